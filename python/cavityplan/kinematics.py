@@ -1,0 +1,103 @@
+"""Forward kinematics of a laser shot and its analytical Jacobian (spec sections 1 and 3).
+
+All arrays are float64, millimetres. The core computes; this module converts
+and documents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _core
+from ._validate import as_float_array
+from .model import DepthModel
+
+#: Lever length L between laser origin p_o and centre p_c (mm); s does not depend on it.
+LEVER = _core.LEVER
+
+
+@dataclass(frozen=True)
+class PredictedCavity:
+    """Result of :func:`predict_cavity`."""
+
+    #: Post-ablation points q_k = p_k + d_k v_c, shape (M, 3).
+    points: np.ndarray
+    #: Depth of cut d_k = f(s_k), shape (M,).
+    depth: np.ndarray
+    #: Distance of p_k to the beam axis through p_c, shape (M,).
+    s: np.ndarray
+
+
+def _model(model) -> DepthModel:
+    if not isinstance(model, DepthModel):
+        raise TypeError(f"model: expected a cavityplan.DepthModel, got {type(model).__name__}")
+    return model
+
+
+def _inputs(pre_points, center, direction):
+    p = as_float_array("pre_points", pre_points, ndim=2, shape=(None, 3))
+    if p.shape[0] == 0:
+        raise ValueError("pre_points: expected (M, 3) with M >= 1, got (0, 3)")
+    c = as_float_array("center", center, ndim=1, shape=(3,))
+    v = as_float_array("direction", direction, ndim=1, shape=(3,))
+    return p, c, v
+
+
+def predict_cavity(pre_points, center, direction, model, *, parallel: bool = True) -> PredictedCavity:
+    """Predicted post-ablation surface of one shot.
+
+    Parameters
+    ----------
+    pre_points : array_like, shape (M, 3)
+        Pre-ablation surface points p_k (mm).
+    center : array_like, shape (3,)
+        Ablation centre p_c (mm).
+    direction : array_like, shape (3,)
+        Incident vector v_c (into the tissue; need not be unit: q scales with |v_c|).
+    model : DepthModel
+    parallel : bool
+        Let large M (>= 32768) use all cores.
+
+    Returns
+    -------
+    PredictedCavity with ``points`` (M, 3), ``depth`` (M,) and ``s`` (M,).
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, NaN/inf, an empty point set, or a (near-)zero direction.
+    TypeError
+        ``model`` is not a DepthModel.
+    """
+    p, c, v = _inputs(pre_points, center, direction)
+    q, d, s = _core.forward(p, c, v, _model(model)._net, parallel)
+    return PredictedCavity(points=q, depth=d, s=s)
+
+
+def cavity_jacobian(pre_points, center, direction, model, *, parallel: bool = True) -> np.ndarray:
+    """Analytical Jacobian dq_k/dX, shape (M, 3, 6), columns (p_c x, y, z, v_c x, y, z).
+
+    At points on the beam axis (s = 0) the zero subgradient of s is used.
+    Raises as :func:`predict_cavity`.
+    """
+    p, c, v = _inputs(pre_points, center, direction)
+    return _core.jacobian(p, c, v, _model(model)._net, parallel)
+
+
+def normal_equations(pre_points, targets, center, direction, model, *, parallel: bool = True):
+    """Gauss-Newton products of F(X) = sum_k |q_k(X) - q*_k|^2 without building J.
+
+    Returns
+    -------
+    jtj : ndarray (6, 6)
+        J^T J.
+    jtr : ndarray (6,)
+        J^T r with r = q - q*; the gradient of F is ``2 * jtr``.
+    cost : float
+        F.
+    """
+    p, c, v = _inputs(pre_points, center, direction)
+    t = as_float_array("targets", targets, ndim=2, shape=(p.shape[0], 3))
+    return _core.normal_equations(p, t, c, v, _model(model)._net, parallel)

@@ -1,0 +1,145 @@
+"""The depth model d = f(s): a one-hidden-layer tansig network in mapminmax transforms.
+
+See ``spec/model.md`` section 2::
+
+    x = (s - s_min) / (s_max - s_min) * 2 - 1
+    y = W2 . tanh(W1 x + b1) + b2
+    d = (y + 1) / 2 * (d_max - d_min) + d_min
+
+Evaluation runs in the Rust core (``cavityplan._core.DepthNet``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import _core
+from ._validate import as_float_array
+
+FORMAT = "cavityplan-depth-model"
+FORMAT_VERSION = 1
+
+
+class DepthModel:
+    """Depth of cut (mm) as a function of the distance to the laser centre s (mm).
+
+    Parameters
+    ----------
+    w1, b1, w2 : array_like, shape (H,)
+        Input weights, hidden biases and output weights of the H hidden units.
+    b2 : float
+        Output bias.
+    s_range, d_range : array_like, shape (2,)
+        ``(min, max)`` of the mapminmax transforms of input s and output d (mm).
+
+    Raises
+    ------
+    ValueError
+        On mismatched lengths, non-finite values or a range with max <= min.
+    """
+
+    def __init__(self, w1, b1, w2, b2, s_range, d_range):
+        w1 = np.atleast_1d(as_float_array("w1", w1))
+        b1 = np.atleast_1d(as_float_array("b1", b1))
+        w2 = np.atleast_1d(as_float_array("w2", w2))
+        b2 = float(as_float_array("b2", b2, ndim=0))
+        s_range = as_float_array("s_range", s_range, ndim=1, shape=(2,))
+        d_range = as_float_array("d_range", d_range, ndim=1, shape=(2,))
+        self._net = _core.DepthNet(w1, b1, w2, b2, s_range, d_range)
+        self.w1, self.b1, self.w2, self.b2 = w1, b1, w2, b2
+        self.s_range, self.d_range = s_range, d_range
+        for a in (self.w1, self.b1, self.w2, self.s_range, self.d_range):
+            a.flags.writeable = False
+        #: Filled by :meth:`fit`: training curve, stopping epoch, restarts, ...
+        self.fit_info_: dict | None = None
+
+    @property
+    def hidden(self) -> int:
+        """Number of hidden units H (1 is the paper's SLP)."""
+        return int(self.w1.shape[0])
+
+    def __call__(self, s) -> np.ndarray:
+        """Depth of cut f(s) (mm), elementwise over an array of s (mm)."""
+        return self._net.value(as_float_array("s", s))
+
+    def derivative(self, s) -> np.ndarray:
+        """df/ds elementwise (mm per mm)."""
+        return self._net.derivative(as_float_array("s", s))
+
+    def params(self) -> dict:
+        return {
+            "hidden": self.hidden,
+            "w1": self.w1.tolist(),
+            "b1": self.b1.tolist(),
+            "w2": self.w2.tolist(),
+            "b2": self.b2,
+            "s_range": self.s_range.tolist(),
+            "d_range": self.d_range.tolist(),
+        }
+
+    def to_dict(self) -> dict:
+        d = {"format": FORMAT, "version": FORMAT_VERSION, **self.params()}
+        if self.fit_info_ is not None:
+            d["fit_info"] = _jsonable(self.fit_info_)
+        return d
+
+    def save(self, path, *, overwrite: bool = False) -> Path:
+        """Writes the model as a versioned JSON file (floats round-trip exactly).
+
+        Raises ``FileExistsError`` if ``path`` exists and ``overwrite`` is False.
+        """
+        path = Path(path)
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path}: exists; pass overwrite=True to replace it")
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2))
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "model") -> DepthModel:
+        if d.get("format") != FORMAT:
+            raise ValueError(f"{source}: field 'format' must be {FORMAT!r}, got {d.get('format')!r}")
+        if d.get("version") != FORMAT_VERSION:
+            raise ValueError(f"{source}: unsupported version {d.get('version')!r} (this reader knows {FORMAT_VERSION})")
+        for key in ("w1", "b1", "w2", "b2", "s_range", "d_range"):
+            if key not in d:
+                raise ValueError(f"{source}: missing field {key!r}")
+        m = cls(d["w1"], d["b1"], d["w2"], d["b2"], d["s_range"], d["d_range"])
+        if "hidden" in d and d["hidden"] != m.hidden:
+            raise ValueError(f"{source}: field 'hidden' is {d['hidden']} but w1 has {m.hidden} units")
+        m.fit_info_ = d.get("fit_info")
+        return m
+
+    @classmethod
+    def load(cls, path) -> DepthModel:
+        """Reads a file written by :meth:`save`; errors name the file and the field."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: no such model file") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: expected a JSON object")
+        return cls.from_dict(d, source=str(path))
+
+    def __repr__(self) -> str:
+        return f"DepthModel(hidden={self.hidden}, s_range={self.s_range.tolist()}, d_range={self.d_range.tolist()})"
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

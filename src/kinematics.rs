@@ -1,0 +1,552 @@
+//! Forward kinematics of one laser shot and its analytical Jacobian.
+//!
+//! Laser configuration X = (p_c, v_c). For a pre-ablation point p_k (spec section 1):
+//!
+//! ```text
+//! p_o    = p_c - L v_c                      (L = 1)
+//! p_proj = p_k - [v.(p_k - p_o) / |v|^2] v  (projection on the laser incident plane)
+//! s_k    = |p_proj - p_o| = |P (p_k - p_c)|,  P = I - v v^T / |v|^2
+//! d_k    = f(s_k)
+//! q_k    = p_k + d_k v_c
+//! ```
+//!
+//! With a = p_k - p_c, t = v.a / |v|^2, e = a - t v, s = |e| and e_hat = e / s:
+//!
+//! ```text
+//! ds/dp_c = -e_hat^T            ds/dv_c = -t e_hat^T
+//! dq/dX   = v G^T + d [0 | I],  G = -f'(s) (e_hat, t e_hat)   (3 x 6, X = (p_c, v_c))
+//! ```
+//!
+//! (the paper's appendix has the opposite sign for ds/dp_c: it leaves out that
+//! p_o moves with p_c). At s below [`S_EPS`] the distance is not differentiable
+//! and the zero subgradient is used (e_hat = 0).
+//!
+//! Each 3x6 block is a rank-one term plus d [0 | I], so the Gauss-Newton
+//! products J^T J and J^T r are accumulated in one O(M) pass without building J.
+
+use crate::depth::DepthNet;
+use crate::error::{check_finite, CoreError, Result};
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use rayon::prelude::*;
+
+/// Lever length L between the laser origin p_o and the centre p_c (mm).
+pub const LEVER: f64 = 1.0;
+/// Below this distance to the beam axis (mm) ds/dX is taken as the zero subgradient.
+pub const S_EPS: f64 = 1e-12;
+/// Incident vectors shorter than this are rejected as degenerate.
+pub const MIN_DIRECTION_NORM: f64 = 1e-8;
+/// Point counts from which the kernels split work over rayon's pool.
+pub const PARALLEL_THRESHOLD: usize = 32_768;
+/// Fixed chunk size for parallel reductions: results do not depend on the thread count.
+const CHUNK: usize = 8_192;
+
+/// A validated laser configuration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Config {
+    pub center: Vector3<f64>,
+    pub direction: Vector3<f64>,
+}
+
+impl Config {
+    pub fn new(center: [f64; 3], direction: [f64; 3]) -> Result<Self> {
+        check_finite("center", &center)?;
+        check_finite("direction", &direction)?;
+        let v = Vector3::from(direction);
+        if v.norm() < MIN_DIRECTION_NORM {
+            return Err(CoreError::arg(
+                "direction",
+                format!(
+                    "incident vector has norm {:.3e}, below {MIN_DIRECTION_NORM:e}: no beam axis",
+                    v.norm()
+                ),
+            ));
+        }
+        Ok(Config {
+            center: Vector3::from(center),
+            direction: v,
+        })
+    }
+
+    /// From X = (p_c, v_c) as a 6-vector.
+    pub fn from_x(x: &[f64; 6]) -> Result<Self> {
+        Config::new([x[0], x[1], x[2]], [x[3], x[4], x[5]])
+    }
+
+    pub fn x(&self) -> [f64; 6] {
+        let (c, v) = (self.center, self.direction);
+        [c.x, c.y, c.z, v.x, v.y, v.z]
+    }
+}
+
+/// Output of the forward kinematics.
+#[derive(Debug, Clone, Default)]
+pub struct Cavity {
+    /// Post-ablation points q_k.
+    pub points: Vec<[f64; 3]>,
+    /// Depth of cut d_k = f(s_k).
+    pub depth: Vec<f64>,
+    /// Distance to the laser centre (beam axis) s_k.
+    pub s: Vec<f64>,
+}
+
+/// Gauss-Newton products for F(X) = sum_k |q_k(X) - q*_k|^2.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormalEquations {
+    /// J^T J (6x6).
+    pub jtj: Matrix6<f64>,
+    /// J^T r (6); the gradient of F is 2 J^T r.
+    pub jtr: Vector6<f64>,
+    /// F = sum |r_k|^2 (no factor 1/2).
+    pub cost: f64,
+}
+
+/// Validates a point set: non-empty, finite.
+pub fn check_points(arg: &str, points: &[[f64; 3]]) -> Result<()> {
+    if points.is_empty() {
+        return Err(CoreError::arg(
+            arg,
+            "expected (M, 3) with M >= 1, got M = 0",
+        ));
+    }
+    for (k, p) in points.iter().enumerate() {
+        if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
+            return Err(CoreError::arg(
+                arg,
+                format!("row {k} holds a non-finite value {p:?}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Per-point geometry: (e, s, t) with e = P(p - p_c), s = |e|, t = v.(p - p_c)/|v|^2.
+#[inline(always)]
+fn axis_offset(
+    p: &[f64; 3],
+    c: &Vector3<f64>,
+    v: &Vector3<f64>,
+    inv_vv: f64,
+) -> (Vector3<f64>, f64, f64) {
+    let a = Vector3::new(p[0] - c.x, p[1] - c.y, p[2] - c.z);
+    let t = v.dot(&a) * inv_vv;
+    let e = a - v * t;
+    (e, e.norm(), t)
+}
+
+#[inline(always)]
+fn unit_or_zero(e: Vector3<f64>, s: f64) -> Vector3<f64> {
+    if s > S_EPS {
+        e / s
+    } else {
+        Vector3::zeros()
+    }
+}
+
+fn use_parallel(m: usize, parallel: bool) -> bool {
+    parallel && m >= PARALLEL_THRESHOLD
+}
+
+/// Forward kinematics for all points. `parallel` lets large M use rayon's pool.
+pub fn forward(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+) -> Result<Cavity> {
+    check_points("pre_points", points)?;
+    let v = cfg.direction;
+    let c = cfg.center;
+    let inv_vv = 1.0 / v.norm_squared();
+    let one = |p: &[f64; 3]| {
+        let (_, s, _) = axis_offset(p, &c, &v, inv_vv);
+        let d = net.value(s);
+        ([p[0] + d * v.x, p[1] + d * v.y, p[2] + d * v.z], d, s)
+    };
+    let m = points.len();
+    let mut out = Cavity {
+        points: vec![[0.0; 3]; m],
+        depth: vec![0.0; m],
+        s: vec![0.0; m],
+    };
+    if use_parallel(m, parallel) {
+        out.points
+            .par_iter_mut()
+            .zip(out.depth.par_iter_mut())
+            .zip(out.s.par_iter_mut())
+            .zip(points.par_iter())
+            .for_each(|(((q, d), s), p)| {
+                let r = one(p);
+                *q = r.0;
+                *d = r.1;
+                *s = r.2;
+            });
+    } else {
+        for (k, p) in points.iter().enumerate() {
+            let r = one(p);
+            out.points[k] = r.0;
+            out.depth[k] = r.1;
+            out.s[k] = r.2;
+        }
+    }
+    check_finite("predicted depth", &out.depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
+    Ok(out)
+}
+
+/// One point's 3x6 Jacobian block dq_k/dX, row-major.
+#[inline(always)]
+fn jacobian_block(
+    p: &[f64; 3],
+    c: &Vector3<f64>,
+    v: &Vector3<f64>,
+    inv_vv: f64,
+    net: &DepthNet,
+) -> [[f64; 6]; 3] {
+    let (e, s, t) = axis_offset(p, c, v, inv_vv);
+    let (d, fp) = net.value_and_derivative(s);
+    let eh = unit_or_zero(e, s);
+    let g = [
+        -fp * eh.x,
+        -fp * eh.y,
+        -fp * eh.z,
+        -fp * t * eh.x,
+        -fp * t * eh.y,
+        -fp * t * eh.z,
+    ];
+    let mut b = [[0.0; 6]; 3];
+    for i in 0..3 {
+        for j in 0..6 {
+            b[i][j] = v[i] * g[j];
+        }
+        b[i][3 + i] += d;
+    }
+    b
+}
+
+/// The full Jacobian dq/dX, one 3x6 block per point (columns p_c x, y, z, v_c x, y, z).
+pub fn jacobian(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+) -> Result<Vec<[[f64; 6]; 3]>> {
+    check_points("pre_points", points)?;
+    let v = cfg.direction;
+    let c = cfg.center;
+    let inv_vv = 1.0 / v.norm_squared();
+    let out: Vec<[[f64; 6]; 3]> = if use_parallel(points.len(), parallel) {
+        points
+            .par_iter()
+            .map(|p| jacobian_block(p, &c, &v, inv_vv, net))
+            .collect()
+    } else {
+        points
+            .iter()
+            .map(|p| jacobian_block(p, &c, &v, inv_vv, net))
+            .collect()
+    };
+    Ok(out)
+}
+
+/// Partial sums of the normal equations over a run of points.
+#[derive(Clone, Copy)]
+struct Accum {
+    a1: Matrix3<f64>,   // sum f'^2 e e^T
+    a2: Matrix3<f64>,   // sum f'^2 t e e^T
+    a3: Matrix3<f64>,   // sum f'^2 t^2 e e^T
+    gsum: Vector6<f64>, // sum d G
+    d2: f64,            // sum d^2
+    jtr: Vector6<f64>,
+    cost: f64,
+}
+
+impl Accum {
+    fn zero() -> Self {
+        Accum {
+            a1: Matrix3::zeros(),
+            a2: Matrix3::zeros(),
+            a3: Matrix3::zeros(),
+            gsum: Vector6::zeros(),
+            d2: 0.0,
+            jtr: Vector6::zeros(),
+            cost: 0.0,
+        }
+    }
+    fn add(mut self, o: &Accum) -> Self {
+        self.a1 += o.a1;
+        self.a2 += o.a2;
+        self.a3 += o.a3;
+        self.gsum += o.gsum;
+        self.d2 += o.d2;
+        self.jtr += o.jtr;
+        self.cost += o.cost;
+        self
+    }
+}
+
+fn accumulate(
+    points: &[[f64; 3]],
+    targets: &[[f64; 3]],
+    c: &Vector3<f64>,
+    v: &Vector3<f64>,
+    net: &DepthNet,
+) -> Accum {
+    let inv_vv = 1.0 / v.norm_squared();
+    let mut acc = Accum::zero();
+    for (p, qs) in points.iter().zip(targets.iter()) {
+        let (e, s, t) = axis_offset(p, c, v, inv_vv);
+        let (d, fp) = net.value_and_derivative(s);
+        let eh = unit_or_zero(e, s);
+        let r = Vector3::new(
+            p[0] + d * v.x - qs[0],
+            p[1] + d * v.y - qs[1],
+            p[2] + d * v.z - qs[2],
+        );
+        let w = fp * fp;
+        let ee = eh * eh.transpose() * w;
+        acc.a1 += ee;
+        acc.a2 += ee * t;
+        acc.a3 += ee * (t * t);
+        let g = Vector6::new(
+            -fp * eh.x,
+            -fp * eh.y,
+            -fp * eh.z,
+            -fp * t * eh.x,
+            -fp * t * eh.y,
+            -fp * t * eh.z,
+        );
+        acc.gsum += g * d;
+        acc.d2 += d * d;
+        let vr = v.dot(&r);
+        acc.jtr += g * vr;
+        acc.jtr[3] += d * r.x;
+        acc.jtr[4] += d * r.y;
+        acc.jtr[5] += d * r.z;
+        acc.cost += r.norm_squared();
+    }
+    acc
+}
+
+/// J^T J, J^T r and F in one pass over the points, without materialising J.
+pub fn normal_equations(
+    points: &[[f64; 3]],
+    targets: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+) -> Result<NormalEquations> {
+    check_points("pre_points", points)?;
+    check_points("targets", targets)?;
+    if points.len() != targets.len() {
+        return Err(CoreError::arg(
+            "targets",
+            format!(
+                "expected ({}, 3) like pre_points, got ({}, 3)",
+                points.len(),
+                targets.len()
+            ),
+        ));
+    }
+    Ok(normal_equations_unchecked(
+        points, targets, cfg, net, parallel,
+    ))
+}
+
+/// As [`normal_equations`], for callers that validated the inputs already (the planner loop).
+pub fn normal_equations_unchecked(
+    points: &[[f64; 3]],
+    targets: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+) -> NormalEquations {
+    let (c, v) = (cfg.center, cfg.direction);
+    let acc = if use_parallel(points.len(), parallel) {
+        let parts: Vec<Accum> = points
+            .par_chunks(CHUNK)
+            .zip(targets.par_chunks(CHUNK))
+            .map(|(p, q)| accumulate(p, q, &c, &v, net))
+            .collect();
+        parts.iter().fold(Accum::zero(), |a, b| a.add(b))
+    } else {
+        accumulate(points, targets, &c, &v, net)
+    };
+    let vv = v.norm_squared();
+    let mut jtj = Matrix6::zeros();
+    jtj.fixed_view_mut::<3, 3>(0, 0).copy_from(&(acc.a1 * vv));
+    jtj.fixed_view_mut::<3, 3>(0, 3).copy_from(&(acc.a2 * vv));
+    jtj.fixed_view_mut::<3, 3>(3, 0).copy_from(&(acc.a2 * vv));
+    jtj.fixed_view_mut::<3, 3>(3, 3).copy_from(&(acc.a3 * vv));
+    let h = Vector6::new(0.0, 0.0, 0.0, v.x, v.y, v.z);
+    jtj += acc.gsum * h.transpose() + h * acc.gsum.transpose();
+    for i in 3..6 {
+        jtj[(i, i)] += acc.d2;
+    }
+    NormalEquations {
+        jtj,
+        jtr: acc.jtr,
+        cost: acc.cost,
+    }
+}
+
+/// F(X) = sum |q_k(X) - q*_k|^2 alone (line searches need no derivatives).
+pub fn cost_unchecked(
+    points: &[[f64; 3]],
+    targets: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+) -> f64 {
+    let (c, v) = (cfg.center, cfg.direction);
+    let inv_vv = 1.0 / v.norm_squared();
+    let part = |ps: &[[f64; 3]], qs: &[[f64; 3]]| -> f64 {
+        let mut f = 0.0;
+        for (p, q) in ps.iter().zip(qs.iter()) {
+            let (_, s, _) = axis_offset(p, &c, &v, inv_vv);
+            let d = net.value(s);
+            let r = Vector3::new(
+                p[0] + d * v.x - q[0],
+                p[1] + d * v.y - q[1],
+                p[2] + d * v.z - q[2],
+            );
+            f += r.norm_squared();
+        }
+        f
+    };
+    if use_parallel(points.len(), parallel) {
+        let parts: Vec<f64> = points
+            .par_chunks(CHUNK)
+            .zip(targets.par_chunks(CHUNK))
+            .map(|(p, q)| part(p, q))
+            .collect();
+        parts.iter().sum()
+    } else {
+        part(points, targets)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn net(h: usize, rng: &mut ChaCha8Rng) -> DepthNet {
+        let w1 = (0..h).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let b1 = (0..h).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let w2 = (0..h).map(|_| rng.random_range(-1.0..1.0)).collect();
+        DepthNet::new(w1, b1, w2, 0.2, [0.0, 1.0], [0.0, 0.9]).unwrap()
+    }
+
+    fn setup(rng: &mut ChaCha8Rng, m: usize) -> (Vec<[f64; 3]>, Config) {
+        let pts = (0..m)
+            .map(|_| {
+                [
+                    rng.random_range(-1.5..1.5),
+                    rng.random_range(-1.5..1.5),
+                    rng.random_range(-0.1..0.1),
+                ]
+            })
+            .collect();
+        let tx: f64 = rng.random_range(-1.0..1.0);
+        let ty: f64 = rng.random_range(-1.0..1.0);
+        let v = [ty.sin() * 0.9, -tx.sin() * 1.1, -1.0];
+        let cfg = Config::new(
+            [
+                rng.random_range(-0.3..0.3),
+                rng.random_range(-0.3..0.3),
+                0.0,
+            ],
+            v,
+        )
+        .unwrap();
+        (pts, cfg)
+    }
+
+    #[test]
+    fn jacobian_matches_central_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for h in [1, 3, 6] {
+            let n = net(h, &mut rng);
+            let (pts, cfg) = setup(&mut rng, 40);
+            let jac = jacobian(&pts, &cfg, &n, false).unwrap();
+            let x = cfg.x();
+            for j in 0..6 {
+                let step = 1e-6;
+                let mut xp = x;
+                let mut xm = x;
+                xp[j] += step;
+                xm[j] -= step;
+                let qp = forward(&pts, &Config::from_x(&xp).unwrap(), &n, false).unwrap();
+                let qm = forward(&pts, &Config::from_x(&xm).unwrap(), &n, false).unwrap();
+                for k in 0..pts.len() {
+                    for i in 0..3 {
+                        let fd = (qp.points[k][i] - qm.points[k][i]) / (2.0 * step);
+                        let an = jac[k][i][j];
+                        assert!(
+                            (fd - an).abs() <= 1e-6 * (1.0 + an.abs()),
+                            "H={h} k={k} i={i} j={j}: {fd} vs {an}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn normal_equations_equal_dense_products() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let n = net(3, &mut rng);
+        let (pts, cfg) = setup(&mut rng, 100);
+        let targets: Vec<[f64; 3]> = pts
+            .iter()
+            .map(|p| {
+                [
+                    p[0] + rng.random_range(-0.1..0.1),
+                    p[1],
+                    p[2] - rng.random_range(0.0..0.5),
+                ]
+            })
+            .collect();
+        let jac = jacobian(&pts, &cfg, &n, false).unwrap();
+        let fk = forward(&pts, &cfg, &n, false).unwrap();
+        let mut jtj = Matrix6::<f64>::zeros();
+        let mut jtr = Vector6::<f64>::zeros();
+        let mut cost = 0.0;
+        for k in 0..pts.len() {
+            let r: Vec<f64> = (0..3).map(|i| fk.points[k][i] - targets[k][i]).collect();
+            cost += r.iter().map(|x| x * x).sum::<f64>();
+            for a in 0..6 {
+                for i in 0..3 {
+                    jtr[a] += jac[k][i][a] * r[i];
+                    for b in 0..6 {
+                        jtj[(a, b)] += jac[k][i][a] * jac[k][i][b];
+                    }
+                }
+            }
+        }
+        let ne = normal_equations(&pts, &targets, &cfg, &n, false).unwrap();
+        assert!((ne.jtj - jtj).norm() <= 1e-11 * jtj.norm());
+        assert!((ne.jtr - jtr).norm() <= 1e-11 * jtr.norm());
+        assert!((ne.cost - cost).abs() <= 1e-12 * cost);
+        assert!((cost_unchecked(&pts, &targets, &cfg, &n, false) - cost).abs() <= 1e-12 * cost);
+    }
+
+    #[test]
+    fn parallel_equals_serial() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = net(1, &mut rng);
+        let (pts, cfg) = setup(&mut rng, PARALLEL_THRESHOLD + 1000);
+        let a = forward(&pts, &cfg, &n, false).unwrap();
+        let b = forward(&pts, &cfg, &n, true).unwrap();
+        assert_eq!(a.depth, b.depth);
+        let ne1 = normal_equations(&pts, &a.points, &cfg, &n, true).unwrap();
+        let ne2 = normal_equations(&pts, &a.points, &cfg, &n, true).unwrap();
+        assert_eq!(ne1, ne2);
+    }
+
+    #[test]
+    fn degenerate_direction_is_rejected() {
+        assert!(Config::new([0.0; 3], [0.0, 0.0, 1e-12]).is_err());
+        assert!(Config::new([f64::NAN, 0.0, 0.0], [0.0, 0.0, -1.0]).is_err());
+    }
+}

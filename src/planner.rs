@@ -1,0 +1,1 @@
+//! Projected Gauss-Newton planner (spec sections 4-5).

@@ -1,0 +1,124 @@
+//! Where numpy meets the core. Arrays arrive as any-strided float64 views
+//! (C-contiguous or not); the core takes row-major `[f64; 3]` rows, so each
+//! (M, 3) array is copied once into a `Vec<[f64; 3]>` here, and only here.
+//! Errors are mapped once: `InvalidArgument` -> `ValueError`,
+//! `Numerical` -> `RuntimeError`, and a panic is caught and raised as
+//! `RuntimeError` so that no `PanicException` reaches Python.
+
+use crate::error::CoreError;
+use numpy::PyReadonlyArrayDyn;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+
+pub fn to_py(e: CoreError) -> PyErr {
+    match e {
+        CoreError::InvalidArgument { .. } => PyValueError::new_err(e.to_string()),
+        CoreError::Numerical(_) => PyRuntimeError::new_err(e.to_string()),
+    }
+}
+
+/// Runs `f`, turning a panic into a `RuntimeError` (a panic here is a bug).
+pub fn guard<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => {
+            let msg = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(PyRuntimeError::new_err(format!(
+                "internal error in cavityplan core (please report): {msg}"
+            )))
+        }
+    }
+}
+
+/// Runs a core computation without the GIL, mapping its error and catching panics.
+pub fn detached<T: Send>(
+    py: Python<'_>,
+    f: impl FnOnce() -> crate::Result<T> + Send,
+) -> PyResult<T> {
+    guard(|| {
+        py.detach(|| catch_unwind(AssertUnwindSafe(f)))
+            .unwrap_or_else(|_| {
+                Err(CoreError::Numerical(
+                    "internal panic in cavityplan core (please report)".into(),
+                ))
+            })
+            .map_err(to_py)
+    })
+}
+
+fn shape_str(shape: &[usize]) -> String {
+    let parts: Vec<String> = shape.iter().map(|s| s.to_string()).collect();
+    if parts.len() == 1 {
+        format!("({},)", parts[0])
+    } else {
+        format!("({})", parts.join(", "))
+    }
+}
+
+/// An (M, 3) float64 array as rows; checks shape and finiteness, naming `arg`.
+pub fn points(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 3]>> {
+    let v = a.as_array();
+    let sh = v.shape();
+    if sh.len() != 2 || sh[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3), got {}",
+            shape_str(sh)
+        )));
+    }
+    if sh[0] == 0 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3) with M >= 1, got (0, 3)"
+        )));
+    }
+    let mut out = Vec::with_capacity(sh[0]);
+    for (k, row) in v.outer_iter().enumerate() {
+        let p = [row[0], row[1], row[2]];
+        if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: row {k} holds a non-finite value {p:?}"
+            )));
+        }
+        out.push(p);
+    }
+    Ok(out)
+}
+
+/// A float64 vector of fixed length N, finite, naming `arg`.
+pub fn vector<const N: usize>(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; N]> {
+    let v = a.as_array();
+    if v.ndim() != 1 || v.len() != N {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected ({N},), got {}",
+            shape_str(v.shape())
+        )));
+    }
+    let mut out = [0.0; N];
+    for (o, x) in out.iter_mut().zip(v.iter()) {
+        if !x.is_finite() {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: contains a non-finite value ({x})"
+            )));
+        }
+        *o = *x;
+    }
+    Ok(out)
+}
+
+/// A 1-D float64 array of any length (copied), finite, naming `arg`.
+pub fn vec1(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<f64>> {
+    let v = a.as_array();
+    if v.ndim() != 1 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected a 1-D array, got {}",
+            shape_str(v.shape())
+        )));
+    }
+    let out: Vec<f64> = v.iter().copied().collect();
+    crate::error::check_finite(arg, &out).map_err(to_py)?;
+    Ok(out)
+}

@@ -1,0 +1,1 @@
+//! Volumetric metrics on the laser incident plane (spec section 7).
