@@ -1,0 +1,2 @@
+//! Criterion benches of the planner module (filled in by its issue).
+fn main() {}
