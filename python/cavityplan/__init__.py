@@ -6,16 +6,23 @@ z points up, out of the tissue; the incident vector points into it.
 """
 
 from . import _core
+from .dataset import CavityDataset, ProcessedCavity, process_cavity
+from .fitting import LMSettings, fit_depth_model
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
 
 __version__ = _core.__version__
 
 __all__ = [
-    "LEVER",
+    "CavityDataset",
     "DepthModel",
+    "LEVER",
+    "LMSettings",
     "PredictedCavity",
+    "ProcessedCavity",
     "cavity_jacobian",
+    "fit_depth_model",
     "normal_equations",
     "predict_cavity",
+    "process_cavity",
 ]

@@ -101,6 +101,19 @@ class DepthModel:
         return path
 
     @classmethod
+    def fit(cls, s, d, hidden: int = 1, **kwargs) -> DepthModel:
+        """Fits the network to (s, d) tuples (mm) by Levenberg-Marquardt with early stopping.
+
+        Thin wrapper of :func:`cavityplan.fitting.fit_depth_model` (see it for the
+        keyword arguments ``seed``, ``restarts``, ``val_fraction``, ``max_fail``,
+        ``epochs``, ``groups``, ``settings`` and what is raised). The returned
+        model carries the training curve, stopping epoch and restarts on ``fit_info_``.
+        """
+        from .fitting import fit_depth_model
+
+        return fit_depth_model(s, d, hidden, **kwargs)
+
+    @classmethod
     def from_dict(cls, d: dict, source: str = "model") -> DepthModel:
         if d.get("format") != FORMAT:
             raise ValueError(f"{source}: field 'format' must be {FORMAT!r}, got {d.get('format')!r}")

@@ -1,0 +1,500 @@
+"""Training tuples (s, d) from measured cavities (spec section 6).
+
+For one reconstructed cavity with a known unit incident vector v_c:
+
+1. **Local surface** around the cavity from the surface points outside the
+   cavity ROI: a robust plane (centre p_N = mean of the inliers, unit normal v_N
+   pointing up, out of the tissue) by iteratively trimmed least squares
+   (points more than 3 robust standard deviations off the plane are dropped,
+   up to 10 rounds). With ``surface="quadric"`` a quadratic height field over
+   that plane is fitted as well (for curved pre-surfaces).
+2. **Depth of cut** of each cavity point p_k: the length of the beam segment
+   from p_k back (along -v_c) to the local surface. For the plane this is the
+   spec's ``d_k = | [(-v_N).(p_k - p_N) / ((-v_N).(-v_c))] (-v_c) |``; for the
+   quadric the ray-surface intersection is a quadratic equation in the length
+   and its root nearest to the point is used. As in the spec the absolute value
+   is taken, so noise points slightly above the surface get a small positive depth.
+3. **Laser centre** by the top-15 % rule: the cavity points are projected along
+   v_c onto the laser incident plane (the plane through p_N perpendicular to
+   v_c; any plane perpendicular to v_c gives the same result); the mean m of the
+   projections of the ``ceil(0.15 K)`` points with the largest depths lies on
+   the beam axis. The returned **p_c is the point where that axis meets the
+   local pre-surface** (plane or quadric), i.e. ``m + t v_c`` with t chosen so
+   the point lies on the surface. s_k = |P(p_k - p_c)| does not depend on where
+   along the axis p_c sits; lifting it to the surface makes p_c a valid
+   ablation centre for the planner and for :func:`cavityplan.predict_cavity`.
+4. **s per point** from the core forward kinematics
+   (:func:`cavityplan.predict_cavity` returns s for any model), and **660
+   points** sampled uniformly at random without replacement (seeded per cavity).
+
+A :class:`CavityDataset` collects the tuples of many cavities (model name and
+cavity index kept) and round-trips through CSV.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._validate import as_float_array
+from .kinematics import predict_cavity
+from .model import DepthModel
+
+#: Points per cavity in the paper's datasets.
+SAMPLES_PER_CAVITY = 660
+#: Share of the deepest points whose mean projection gives the laser centre.
+TOP_FRACTION = 0.15
+
+# A model is needed to call the core FK for s; its depth output is ignored.
+_AXIS_MODEL = DepthModel([0.0], [0.0], [0.0], 0.0, [0.0, 1.0], [0.0, 1.0])
+
+
+# ------------------------------------------------------------------ local surface
+
+
+@dataclass(frozen=True)
+class LocalSurface:
+    """Local pre-ablation surface around a cavity.
+
+    Attributes
+    ----------
+    point : ndarray (3,)
+        p_N, the centre of the inlier surface points (mm).
+    normal : ndarray (3,)
+        v_N, unit normal, z component >= 0 (out of the tissue).
+    quadric : ndarray (6,) or None
+        Height above the plane h(u, w) = c0 + c1 u + c2 w + c3 u^2 + c4 u w + c5 w^2
+        in the plane's frame (u, w, normal) about ``point``; None for a plane.
+    axes : ndarray (2, 3)
+        Unit in-plane axes u and w.
+    n_inliers : int
+        Surface points kept by the robust fit.
+    rms : float
+        RMS residual of the inliers (mm).
+    """
+
+    point: np.ndarray
+    normal: np.ndarray
+    axes: np.ndarray
+    quadric: np.ndarray | None = None
+    n_inliers: int = 0
+    rms: float = 0.0
+
+    def ray_parameter(self, points, direction) -> np.ndarray:
+        """Signed t with ``points - t * direction`` on the surface, shape (K,).
+
+        Positive for points below the surface (the beam must travel back up).
+        For the quadric the root of smallest |t| is used; where the ray misses
+        the quadric (no real root) the plane's t is used.
+        """
+        p = np.asarray(points, float) - self.point
+        v = np.asarray(direction, float)
+        n = self.normal
+        pn, vn = p @ n, v @ n
+        t_plane = pn / vn
+        if self.quadric is None:
+            return t_plane
+        u, w = self.axes
+        pu, pw, vu, vw = p @ u, p @ w, v @ u, v @ w
+        c0, c1, c2, c3, c4, c5 = self.quadric
+        # g(t) = (pn - t vn) - h(pu - t vu, pw - t vw) = A t^2 + B t + C
+        a = -(c3 * vu * vu + c4 * vu * vw + c5 * vw * vw)
+        b = -vn + c1 * vu + c2 * vw + 2 * c3 * pu * vu + c4 * (pu * vw + pw * vu) + 2 * c5 * pw * vw
+        c = pn - (c0 + c1 * pu + c2 * pw + c3 * pu * pu + c4 * pu * pw + c5 * pw * pw)
+        # Roots of A t^2 + B t + C in the cancellation-free form; with A = 0 only r2 is finite.
+        disc = b * b - 4 * a * c
+        ok = disc >= 0
+        qq = -0.5 * (b + np.copysign(np.sqrt(np.where(ok, disc, 0.0)), b))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r1 = np.where(a != 0, qq / a, np.inf)
+            r2 = np.where(qq != 0, c / qq, np.inf)
+        t = np.where(np.abs(r1) < np.abs(r2), r1, r2)
+        return np.where(ok & np.isfinite(t), t, t_plane)
+
+    def lift(self, point, direction) -> np.ndarray:
+        """The point where the line ``point + t direction`` meets the surface, shape (3,)."""
+        p = np.asarray(point, float)[None, :]
+        t = self.ray_parameter(p, direction)[0]
+        return p[0] - t * np.asarray(direction, float)
+
+
+def _plane_frame(normal):
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = helper - (helper @ normal) * normal
+    u /= np.linalg.norm(u)
+    w = np.cross(normal, u)
+    return np.stack([u, w])
+
+
+def fit_local_surface(surround_points, *, surface: str = "plane", k: float = 3.0, rounds: int = 10) -> LocalSurface:
+    """Robust local surface (plane or plane + quadric height) from points around a cavity.
+
+    Parameters
+    ----------
+    surround_points : array_like, shape (M, 3)
+        Pre-surface points outside the cavity ROI (mm).
+    surface : {"plane", "quadric"}
+    k : float
+        Points further than k robust sigmas (1.4826 MAD) from the fit are dropped.
+    rounds : int
+        Maximum trimming rounds.
+
+    Raises
+    ------
+    ValueError
+        Bad shape or non-finite points, an unknown ``surface``, fewer than 3
+        points (6 for a quadric), or (nearly) collinear points.
+    """
+    pts = as_float_array("surround_points", surround_points, ndim=2, shape=(None, 3))
+    if surface not in ("plane", "quadric"):
+        raise ValueError(f"surface: expected 'plane' or 'quadric', got {surface!r}")
+    need = 3 if surface == "plane" else 6
+    if pts.shape[0] < need:
+        raise ValueError(f"surround_points: need at least {need} points for a {surface} fit, got {pts.shape[0]}")
+    mask = np.ones(pts.shape[0], bool)
+    for _ in range(rounds):
+        centre = pts[mask].mean(axis=0)
+        _, sv, vt = np.linalg.svd(pts[mask] - centre, full_matrices=False)
+        if sv[1] <= 1e-9 * max(sv[0], 1e-300):
+            raise ValueError("surround_points: points are (nearly) collinear; no local plane")
+        normal = vt[2] if vt[2][2] >= 0 else -vt[2]
+        axes = _plane_frame(normal)
+        coef = None
+        rel = pts - centre
+        if surface == "quadric":
+            u, w = rel[mask] @ axes[0], rel[mask] @ axes[1]
+            design = np.column_stack([np.ones_like(u), u, w, u * u, u * w, w * w])
+            coef, *_ = np.linalg.lstsq(design, rel[mask] @ normal, rcond=None)
+            ua, wa = rel @ axes[0], rel @ axes[1]
+            resid = rel @ normal - np.column_stack([np.ones_like(ua), ua, wa, ua * ua, ua * wa, wa * wa]) @ coef
+        else:
+            resid = rel @ normal
+        r_in = resid[mask]
+        sigma = 1.4826 * np.median(np.abs(r_in - np.median(r_in)))
+        new = np.abs(resid - np.median(r_in)) <= max(k * sigma, 1e-12)
+        if new.sum() < need or np.array_equal(new, mask):
+            break
+        mask = new
+    rms = float(np.sqrt(np.mean(resid[mask] ** 2)))
+    return LocalSurface(point=centre, normal=normal, axes=axes, quadric=coef, n_inliers=int(mask.sum()), rms=rms)
+
+
+# ------------------------------------------------------------------ formulas
+
+
+def _unit(name, v):
+    v = as_float_array(name, v, ndim=1, shape=(3,))
+    nv = np.linalg.norm(v)
+    if nv < 1e-12:
+        raise ValueError(f"{name}: (near-)zero vector")
+    return v / nv
+
+
+def depth_of_cut(points, plane_point, plane_normal, direction) -> np.ndarray:
+    """Spec section 6 step 2 for a plane: ``|[(-v_N).(p - p_N) / ((-v_N).(-v_c))] (-v_c)|``.
+
+    Parameters
+    ----------
+    points : array_like (K, 3)
+        Cavity points (mm).
+    plane_point, plane_normal : array_like (3,)
+        p_N and v_N of the local surface plane (v_N need not be unit).
+    direction : array_like (3,)
+        v_c (normalised here, so the result is a length in mm).
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, non-finite values, or a beam parallel to the plane.
+    """
+    p = as_float_array("points", points, ndim=2, shape=(None, 3))
+    pn = as_float_array("plane_point", plane_point, ndim=1, shape=(3,))
+    n = _unit("plane_normal", plane_normal)
+    v = _unit("direction", direction)
+    denom = (-n) @ (-v)
+    if abs(denom) < 1e-9:
+        raise ValueError("direction: beam is parallel to the local surface plane")
+    coef = ((p - pn) @ (-n)) / denom
+    return np.linalg.norm(coef[:, None] * (-v)[None, :], axis=1)
+
+
+def top_fraction_center(points, depths, direction, plane_point, *, fraction: float = TOP_FRACTION) -> np.ndarray:
+    """Mean of the projections of the ``ceil(fraction K)`` deepest points, shape (3,).
+
+    The projection is along ``direction`` onto the plane through ``plane_point``
+    perpendicular to it (the laser incident plane). Ties in depth are broken by
+    point order (stable sort).
+
+    Raises
+    ------
+    ValueError
+        Mismatched lengths, no points, or ``fraction`` outside (0, 1].
+    """
+    p = as_float_array("points", points, ndim=2, shape=(None, 3))
+    dep = as_float_array("depths", depths, ndim=1, shape=(p.shape[0],))
+    v = _unit("direction", direction)
+    o = as_float_array("plane_point", plane_point, ndim=1, shape=(3,))
+    if p.shape[0] == 0:
+        raise ValueError("points: empty cavity ROI (0 points)")
+    if not (0.0 < fraction <= 1.0):
+        raise ValueError(f"fraction: expected a value in (0, 1], got {fraction!r}")
+    n_top = max(1, math.ceil(fraction * p.shape[0] - 1e-9))
+    top = np.argsort(-dep, kind="stable")[:n_top]
+    proj = p[top] - ((p[top] - o) @ v)[:, None] * v[None, :]
+    return proj.mean(axis=0)
+
+
+# ------------------------------------------------------------------ one cavity
+
+
+@dataclass(frozen=True)
+class ProcessedCavity:
+    """Section-6 processing of one cavity (all lengths mm).
+
+    Attributes
+    ----------
+    surface : LocalSurface
+        p_N (``surface.point``), v_N (``surface.normal``).
+    direction : ndarray (3,)
+        Unit incident vector v_c.
+    center : ndarray (3,)
+        Estimated laser centre p_c on the local pre-surface (see the module docstring).
+    points : ndarray (K, 3)
+        All cavity points.
+    depth, s : ndarray (K,)
+        Depth of cut and distance to the beam axis of every cavity point.
+    sample : ndarray (n,)
+        Indices of the sampled points (sorted).
+    """
+
+    surface: LocalSurface
+    direction: np.ndarray
+    center: np.ndarray
+    points: np.ndarray
+    depth: np.ndarray
+    s: np.ndarray
+    sample: np.ndarray
+
+    @property
+    def s_sample(self) -> np.ndarray:
+        return self.s[self.sample]
+
+    @property
+    def d_sample(self) -> np.ndarray:
+        return self.depth[self.sample]
+
+
+def process_cavity(
+    cavity_points,
+    surround_points,
+    incident_vector,
+    *,
+    n_samples: int = SAMPLES_PER_CAVITY,
+    seed=0,
+    surface: str = "plane",
+    top_fraction: float = TOP_FRACTION,
+    center=None,
+) -> ProcessedCavity:
+    """Runs spec section 6 on one cavity.
+
+    Parameters
+    ----------
+    cavity_points : array_like (K, 3)
+        Reconstructed points inside the cavity ROI (mm).
+    surround_points : array_like (M, 3)
+        Pre-surface points outside the ROI, for the local surface.
+    incident_vector : array_like (3,)
+        Beam direction v_c into the tissue (normalised here).
+    n_samples : int
+        Points sampled uniformly at random without replacement (660 in the paper).
+    seed : int or sequence of int
+        Seeds the sampling (pass e.g. ``(seed, cavity_index)`` for per-cavity streams).
+    surface : {"plane", "quadric"}
+        Local surface model for the depths (plane = the spec).
+    top_fraction : float
+        Share of the deepest points that locate the laser centre.
+    center : array_like (3,), optional
+        A known laser centre; skips the top-15 % estimate (it is still lifted to the surface).
+
+    Raises
+    ------
+    ValueError
+        An empty cavity ROI, fewer cavity points than ``n_samples``, bad
+        shapes or non-finite values, a beam pointing out of the tissue or
+        parallel to the local surface.
+    """
+    pts = as_float_array("cavity_points", cavity_points, ndim=2, shape=(None, 3))
+    if pts.shape[0] == 0:
+        raise ValueError("cavity_points: empty cavity ROI (0 points)")
+    if not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ValueError(f"n_samples: expected an integer >= 1, got {n_samples!r}")
+    if pts.shape[0] < n_samples:
+        raise ValueError(f"cavity_points: too few points to sample {n_samples}: got {pts.shape[0]}")
+    v = _unit("incident_vector", incident_vector)
+    surf = fit_local_surface(surround_points, surface=surface)
+    vn = v @ surf.normal
+    if vn > -1e-6:
+        raise ValueError(
+            f"incident_vector: must point into the tissue (against the surface normal {surf.normal.round(4).tolist()}), "
+            f"got {v.round(4).tolist()}"
+        )
+    t = surf.ray_parameter(pts, v)
+    depth = np.abs(t)
+    if center is None:
+        m = top_fraction_center(pts, depth, v, surf.point, fraction=top_fraction)
+    else:
+        m = as_float_array("center", center, ndim=1, shape=(3,))
+    p_c = surf.lift(m, v)
+    s = predict_cavity(pts, p_c, v, _AXIS_MODEL).s
+    rng = np.random.default_rng(seed)
+    sample = np.sort(rng.choice(pts.shape[0], size=n_samples, replace=False))
+    return ProcessedCavity(surface=surf, direction=v, center=p_c, points=pts, depth=depth, s=s, sample=sample)
+
+
+# ------------------------------------------------------------------ dataset of tuples
+
+
+@dataclass
+class CavityDataset:
+    """(s, d) tuples of many cavities, one row per tuple.
+
+    Attributes
+    ----------
+    model : ndarray of str (N,)
+        Phantom-energy model of the row's cavity.
+    index : ndarray of int (N,)
+        Cavity index within its model (1..6 in the paper).
+    s, d : ndarray (N,)
+        Distance to the laser centre and depth of cut (mm).
+    cavities : dict
+        Optional per-cavity metadata keyed by ``(model, index)``
+        (centre, incident vector, local plane); not saved in the CSV.
+    """
+
+    model: np.ndarray
+    index: np.ndarray
+    s: np.ndarray
+    d: np.ndarray
+    cavities: dict = field(default_factory=dict)
+
+    COLUMNS = ("model", "index", "s_mm", "d_mm")
+
+    def __post_init__(self):
+        self.model = np.asarray(self.model, dtype=str)
+        self.index = np.asarray(self.index, dtype=int)
+        self.s = as_float_array("s", self.s, ndim=1)
+        self.d = as_float_array("d", self.d, ndim=1)
+        n = self.s.shape[0]
+        for name in ("model", "index", "d"):
+            a = getattr(self, name)
+            if a.shape != (n,):
+                raise ValueError(f"{name}: expected ({n},) to match s, got {a.shape}")
+
+    def __len__(self) -> int:
+        return int(self.s.shape[0])
+
+    @classmethod
+    def empty(cls) -> CavityDataset:
+        return cls(np.array([], str), np.array([], int), np.array([]), np.array([]))
+
+    def add(self, model: str, index: int, processed: ProcessedCavity) -> None:
+        """Appends the sampled tuples of one processed cavity."""
+        if (model, int(index)) in self.cavities:
+            raise ValueError(f"cavity {model!r} #{index}: already in the dataset")
+        n = processed.sample.size
+        self.model = np.concatenate([self.model, np.full(n, model)])
+        self.index = np.concatenate([self.index, np.full(n, int(index))])
+        self.s = np.concatenate([self.s, processed.s_sample])
+        self.d = np.concatenate([self.d, processed.d_sample])
+        self.cavities[(model, int(index))] = {
+            "center_mm": processed.center.tolist(),
+            "incident_vector": processed.direction.tolist(),
+            "plane_point_mm": processed.surface.point.tolist(),
+            "plane_normal": processed.surface.normal.tolist(),
+        }
+
+    @property
+    def models(self) -> list[str]:
+        """Model names in order of first appearance."""
+        _, first = np.unique(self.model, return_index=True)
+        return [str(self.model[i]) for i in sorted(first)]
+
+    def indices(self, model: str) -> list[int]:
+        return sorted({int(i) for i in self.index[self.model == model]})
+
+    def select(self, model: str, indices) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, d, index) of the tuples of ``model`` whose cavity index is in ``indices``.
+
+        Raises
+        ------
+        ValueError
+            ``model`` is unknown or any requested cavity is missing.
+        """
+        if model not in set(self.model.tolist()):
+            raise ValueError(f"model: {model!r} not in the dataset (has {self.models})")
+        have = self.indices(model)
+        missing = sorted(set(int(i) for i in indices) - set(have))
+        if missing:
+            raise ValueError(f"model {model!r}: missing cavities {missing} (has {have})")
+        m = (self.model == model) & np.isin(self.index, list(indices))
+        return self.s[m], self.d[m], self.index[m]
+
+    def split(self, model: str, train=(1, 3, 5), test=(2, 4, 6)):
+        """The paper's split: ``((s, d, index) train, (s, d, index) test)``.
+
+        Raises
+        ------
+        ValueError
+            Fewer than two training cavities requested, overlapping sets, or missing cavities.
+        """
+        train, test = tuple(int(i) for i in train), tuple(int(i) for i in test)
+        if len(set(train)) < 2:
+            raise ValueError(f"train: a model needs at least two training cavities, got {list(train)}")
+        if set(train) & set(test):
+            raise ValueError(f"train/test: cavities {sorted(set(train) & set(test))} are in both")
+        return self.select(model, train), self.select(model, test)
+
+    def save_csv(self, path, *, overwrite: bool = False) -> Path:
+        """Writes ``model,index,s_mm,d_mm`` rows (floats round-trip exactly).
+
+        Raises ``FileExistsError`` if ``path`` exists and ``overwrite`` is False.
+        """
+        path = Path(path)
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path}: exists; pass overwrite=True to replace it")
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(self.COLUMNS)
+            for row in zip(self.model, self.index, self.s, self.d):
+                w.writerow([row[0], int(row[1]), repr(float(row[2])), repr(float(row[3]))])
+        return path
+
+    @classmethod
+    def load_csv(cls, path) -> CavityDataset:
+        """Reads a file written by :meth:`save_csv`; errors name the file, line and field."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such dataset file")
+        model, index, s, d = [], [], [], []
+        with open(path, newline="") as fh:
+            r = csv.reader(fh)
+            header = next(r, None)
+            if header is None or tuple(header) != cls.COLUMNS:
+                raise ValueError(f"{path}: header must be {','.join(cls.COLUMNS)}, got {header}")
+            for line, row in enumerate(r, start=2):
+                if len(row) != 4:
+                    raise ValueError(f"{path}:{line}: expected 4 fields, got {len(row)}")
+                try:
+                    model.append(row[0])
+                    index.append(int(row[1]))
+                    s.append(float(row[2]))
+                    d.append(float(row[3]))
+                except ValueError as exc:
+                    raise ValueError(f"{path}:{line}: {exc}") from None
+                if not (math.isfinite(s[-1]) and math.isfinite(d[-1])):
+                    raise ValueError(f"{path}:{line}: non-finite s_mm or d_mm")
+        return cls(np.array(model, str), np.array(index, int), np.array(s, float), np.array(d, float))

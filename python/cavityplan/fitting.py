@@ -1,0 +1,404 @@
+"""Fitting the depth model d = f(s) to (s, d) tuples (spec section 2, paper "Model fitting for SLP").
+
+The paper fits its one-hidden-layer tansig network with MATLAB's ``fitnet`` and
+``trainlm``. This module does the same thing in numpy, step by step:
+
+1. **mapminmax** transforms are taken from the *training* tuples only:
+   ``x = (s - s_min)/(s_max - s_min)*2 - 1`` and ``t = (d - d_min)/(d_max - d_min)*2 - 1``.
+2. The tuples are split at random (seeded) into training and validation sets
+   (``val_fraction`` = 0.2, the paper's 8:2).
+3. **Nguyen-Widrow initialisation** of the hidden layer, as MATLAB's ``initnw`` on
+   inputs already in [-1, 1] with tansig's active region [-2, 2]: every input
+   weight has magnitude ``2 * 0.7 * H`` and a random sign; for H > 1 the biases
+   are spread evenly over ``[-|w|, |w|]`` (sign following the weight), for H = 1
+   (where ``initnw`` puts 0) the bias is drawn uniformly from that interval so
+   that restarts differ. Output weights and bias are uniform in [-1, 1].
+4. **Levenberg-Marquardt** (``trainlm``): each epoch solves
+   ``(J^T J + mu I) dθ = -J^T e`` with the Jacobian J of the normalised
+   residuals e; a step that lowers the training MSE is taken and mu is divided by
+   10, otherwise mu is multiplied by 10 and the step is retried (mu up to 1e10).
+   Starts at mu = 1e-3.
+5. **Validation early stopping**: after every epoch the validation MSE is
+   computed; training stops after it has failed to improve ``max_fail`` = 6
+   epochs in a row, and the parameters of the best validation epoch are kept.
+   Training also stops at ``epochs`` (1000), when the gradient norm of the
+   training MSE drops below ``min_grad`` (1e-7), or when mu exceeds ``mu_max``.
+6. Several seeded **restarts** (different initialisations, same split); the
+   restart with the lowest validation MSE wins.
+
+Everything learned is kept on the returned model's ``fit_info_``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ._validate import as_float_array
+
+# Why the network appears here in numpy: training needs the Jacobian of the
+# residuals with respect to the *weights*, which the core (built for the
+# Jacobian with respect to the laser configuration) does not provide. The fitted
+# model is evaluated by the core, and tests check both agree.
+
+
+@dataclass(frozen=True)
+class LMSettings:
+    """Levenberg-Marquardt settings; defaults are MATLAB ``trainlm``'s.
+
+    Attributes
+    ----------
+    epochs : int
+        Maximum number of epochs (accepted LM steps or failed mu searches).
+    max_fail : int
+        Stop after this many consecutive epochs without validation improvement.
+    mu, mu_dec, mu_inc, mu_max : float
+        Initial damping, its decrease and increase factors and its upper bound.
+    min_grad : float
+        Stop when the norm of the gradient of the training MSE (normalised units) is below this.
+    goal : float
+        Stop when the training MSE (normalised units) is at or below this.
+    """
+
+    epochs: int = 1000
+    max_fail: int = 6
+    mu: float = 1e-3
+    mu_dec: float = 0.1
+    mu_inc: float = 10.0
+    mu_max: float = 1e10
+    min_grad: float = 1e-7
+    goal: float = 0.0
+
+    def __post_init__(self):
+        def bad(field, why):
+            raise ValueError(f"LMSettings.{field}: {why}, got {getattr(self, field)!r}")
+
+        if not isinstance(self.epochs, (int, np.integer)) or self.epochs < 1:
+            bad("epochs", "expected an integer >= 1")
+        if not isinstance(self.max_fail, (int, np.integer)) or self.max_fail < 1:
+            bad("max_fail", "expected an integer >= 1")
+        if not (np.isfinite(self.mu) and self.mu > 0):
+            bad("mu", "expected a finite value > 0")
+        if not (0 < self.mu_dec < 1):
+            bad("mu_dec", "expected a value in (0, 1)")
+        if not (self.mu_inc > 1 and np.isfinite(self.mu_inc)):
+            bad("mu_inc", "expected a finite value > 1")
+        if not (self.mu_max > self.mu):
+            bad("mu_max", "expected a value > mu")
+        if not (self.min_grad >= 0):
+            bad("min_grad", "expected a value >= 0")
+        if not (self.goal >= 0):
+            bad("goal", "expected a value >= 0")
+
+
+# ---------------------------------------------------------------- the network in normalised units
+# Parameter vector theta = [w1 (H), b1 (H), w2 (H), b2] acting on x in [-1, 1], output y in [-1, 1].
+
+
+def n_params(hidden: int) -> int:
+    """Number of weights and biases of an H-unit network: 3H + 1."""
+    return 3 * hidden + 1
+
+
+def unpack(theta: np.ndarray, hidden: int):
+    """Splits theta into (w1, b1, w2, b2)."""
+    h = hidden
+    return theta[:h], theta[h : 2 * h], theta[2 * h : 3 * h], float(theta[3 * h])
+
+
+def net_forward(theta: np.ndarray, x: np.ndarray, hidden: int) -> np.ndarray:
+    """Normalised network output y(x) = w2 . tanh(w1 x + b1) + b2, shape of x."""
+    w1, b1, w2, b2 = unpack(theta, hidden)
+    return np.tanh(np.multiply.outer(x, w1) + b1) @ w2 + b2
+
+
+def net_jacobian(theta: np.ndarray, x: np.ndarray, hidden: int):
+    """Output y (N,) and its Jacobian dy/dtheta (N, 3H + 1)."""
+    w1, b1, w2, b2 = unpack(theta, hidden)
+    a = np.tanh(np.multiply.outer(x, w1) + b1)  # (N, H)
+    y = a @ w2 + b2
+    da = (1.0 - a * a) * w2  # dy/dz, (N, H)
+    jac = np.empty((x.shape[0], n_params(hidden)))
+    jac[:, :hidden] = da * x[:, None]
+    jac[:, hidden : 2 * hidden] = da
+    jac[:, 2 * hidden : 3 * hidden] = a
+    jac[:, 3 * hidden] = 1.0
+    return y, jac
+
+
+def nguyen_widrow(hidden: int, rng: np.random.Generator) -> np.ndarray:
+    """Initial theta by Nguyen-Widrow for inputs in [-1, 1] (see the module docstring)."""
+    mag = 2.0 * 0.7 * hidden  # 0.7 H^(1/R) with R = 1 input, scaled to tansig's active range [-2, 2]
+    sign = np.where(rng.random(hidden) < 0.5, -1.0, 1.0)
+    w1 = mag * sign
+    if hidden == 1:
+        b1 = mag * rng.uniform(-1.0, 1.0, 1)
+    else:
+        b1 = mag * np.linspace(-1.0, 1.0, hidden) * sign
+    w2 = rng.uniform(-1.0, 1.0, hidden)
+    b2 = rng.uniform(-1.0, 1.0)
+    return np.concatenate([w1, b1, w2, [b2]])
+
+
+# ---------------------------------------------------------------- Levenberg-Marquardt
+
+
+@dataclass
+class LMResult:
+    """Outcome of :func:`levenberg_marquardt` (MSEs in normalised output units)."""
+
+    theta: np.ndarray  # parameters of the best epoch (validation, or training without validation)
+    best_epoch: int  # epoch those parameters come from (0 = the initialisation)
+    epochs: int  # epochs run
+    stop_reason: str  # "validation stop", "max epochs", "min gradient", "mu max", "goal"
+    train_mse: list  # training MSE after each epoch, index 0 = initialisation
+    val_mse: list  # validation MSE after each epoch (empty without validation)
+    mu: list  # mu after each epoch
+
+
+def levenberg_marquardt(
+    theta0, x_train, t_train, hidden: int, x_val=None, t_val=None, settings: LMSettings | None = None
+) -> LMResult:
+    """MATLAB ``trainlm``-style Levenberg-Marquardt with validation early stopping.
+
+    Parameters
+    ----------
+    theta0 : ndarray, shape (3H + 1,)
+        Initial parameters in normalised units.
+    x_train, t_train : ndarray, shape (N,)
+        Normalised inputs and targets.
+    hidden : int
+        H.
+    x_val, t_val : ndarray, shape (V,), optional
+        Validation set. Without it there is no early stopping and the last
+        (lowest training MSE) parameters are returned.
+    settings : LMSettings, optional
+
+    Returns
+    -------
+    LMResult
+    """
+    cfg = settings or LMSettings()
+    theta = np.array(theta0, dtype=float)
+    use_val = x_val is not None and len(x_val) > 0
+    n = x_train.shape[0]
+    eye = np.eye(theta.size)
+
+    def val_perf(th):
+        r = net_forward(th, x_val, hidden) - t_val
+        return float(r @ r) / len(x_val)
+
+    y, jac = net_jacobian(theta, x_train, hidden)
+    e = y - t_train
+    perf = float(e @ e) / n
+    train_curve, val_curve, mu_curve = [perf], [], [cfg.mu]
+    mu = cfg.mu
+    best_theta, best_epoch = theta.copy(), 0
+    if use_val:
+        best_vperf = val_perf(theta)
+        val_curve.append(best_vperf)
+    val_fail = 0
+    epoch = 0
+    reason = "max epochs"
+    while True:
+        jj = jac.T @ jac
+        je = jac.T @ e
+        grad_norm = 2.0 * float(np.linalg.norm(je)) / n
+        if perf <= cfg.goal:
+            reason = "goal"
+            break
+        if grad_norm < cfg.min_grad:
+            reason = "min gradient"
+            break
+        if mu > cfg.mu_max:
+            reason = "mu max"
+            break
+        if use_val and val_fail >= cfg.max_fail:
+            reason = "validation stop"
+            break
+        if epoch >= cfg.epochs:
+            reason = "max epochs"
+            break
+        epoch += 1
+        while mu <= cfg.mu_max:
+            try:
+                step = np.linalg.solve(jj + mu * eye, -je)
+            except np.linalg.LinAlgError:
+                mu *= cfg.mu_inc
+                continue
+            cand = theta + step
+            y2, jac2 = net_jacobian(cand, x_train, hidden)
+            e2 = y2 - t_train
+            perf2 = float(e2 @ e2) / n
+            if np.isfinite(perf2) and perf2 < perf:
+                theta, y, jac, e, perf = cand, y2, jac2, e2, perf2
+                mu = max(mu * cfg.mu_dec, 1e-20)
+                break
+            mu *= cfg.mu_inc
+        train_curve.append(perf)
+        mu_curve.append(mu)
+        if use_val:
+            vperf = val_perf(theta)
+            val_curve.append(vperf)
+            if vperf < best_vperf:
+                best_vperf, best_theta, best_epoch, val_fail = vperf, theta.copy(), epoch, 0
+            else:
+                val_fail += 1
+        else:
+            best_theta, best_epoch = theta.copy(), epoch
+    return LMResult(
+        theta=best_theta,
+        best_epoch=best_epoch,
+        epochs=epoch,
+        stop_reason=reason,
+        train_mse=train_curve,
+        val_mse=val_curve,
+        mu=mu_curve,
+    )
+
+
+# ---------------------------------------------------------------- DepthModel.fit
+
+
+def _bounds(name: str, a: np.ndarray) -> tuple[float, float]:
+    lo, hi = float(a.min()), float(a.max())
+    if not hi > lo:
+        raise ValueError(f"{name}: all training values equal ({lo}); mapminmax needs a spread")
+    return lo, hi
+
+
+def fit_depth_model(
+    s,
+    d,
+    hidden: int = 1,
+    *,
+    seed: int = 0,
+    restarts: int = 5,
+    val_fraction: float = 0.2,
+    max_fail: int = 6,
+    epochs: int = 1000,
+    groups=None,
+    settings: LMSettings | None = None,
+):
+    """Fits a :class:`~cavityplan.DepthModel` to (s, d) tuples; see the module docstring.
+
+    Parameters
+    ----------
+    s, d : array_like, shape (N,)
+        Distances to the laser centre and depths of cut (mm).
+    hidden : int
+        Number of hidden units H (1 = the paper's SLP).
+    seed : int
+        Seeds the train/validation split and every restart's initialisation.
+    restarts : int
+        Number of initialisations tried (>= 1); the lowest validation MSE wins.
+    val_fraction : float
+        Share of the tuples held out for early stopping, in [0, 0.5); 0 trains
+        without validation (to convergence).
+    max_fail, epochs : int
+        Early-stopping patience and epoch cap (override ``settings``).
+    groups : array_like, shape (N,), optional
+        Cavity index of each tuple; when given at least two distinct cavities are required.
+    settings : LMSettings, optional
+        Further Levenberg-Marquardt settings.
+
+    Returns
+    -------
+    DepthModel
+        With ``fit_info_`` holding: hidden, seed, n_train, n_val, the chosen
+        restart, its training/validation MSE curves (mm^2, per epoch),
+        best (stopping) epoch, stop reason, and a summary of every restart.
+
+    Raises
+    ------
+    ValueError
+        Non-1-D, mismatched or non-finite s/d, too few tuples (fewer than
+        2 (3H + 1)), s or d without spread, fewer than two cavities in
+        ``groups``, or bad settings.
+    """
+    from .model import DepthModel
+
+    s = as_float_array("s", s, ndim=1)
+    d = as_float_array("d", d, ndim=1)
+    if s.shape != d.shape:
+        raise ValueError(f"d: expected ({s.shape[0]},) to match s, got {d.shape}")
+    if not isinstance(hidden, (int, np.integer)) or hidden < 1:
+        raise ValueError(f"hidden: expected an integer >= 1, got {hidden!r}")
+    if not isinstance(restarts, (int, np.integer)) or restarts < 1:
+        raise ValueError(f"restarts: expected an integer >= 1, got {restarts!r}")
+    if not (0.0 <= val_fraction < 0.5):
+        raise ValueError(f"val_fraction: expected a value in [0, 0.5), got {val_fraction!r}")
+    need = 2 * n_params(hidden)
+    if s.shape[0] < need:
+        raise ValueError(f"s: too few tuples for H = {hidden}: need at least {need}, got {s.shape[0]}")
+    if groups is not None:
+        g = np.asarray(groups)
+        if g.shape != s.shape:
+            raise ValueError(f"groups: expected ({s.shape[0]},) to match s, got {g.shape}")
+        distinct = np.unique(g)
+        if distinct.size < 2:
+            raise ValueError(
+                f"groups: training data must come from at least two cavities, got {distinct.size} ({distinct.tolist()})"
+            )
+    base = settings or LMSettings()
+    cfg = LMSettings(**{**asdict(base), "max_fail": max_fail, "epochs": epochs})
+
+    ss = np.random.SeedSequence(seed)
+    split_seq, *init_seqs = ss.spawn(1 + restarts)
+    n = s.shape[0]
+    n_val = int(round(val_fraction * n))
+    perm = np.random.default_rng(split_seq).permutation(n)
+    val_idx, train_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
+
+    s_range = _bounds("s", s[train_idx])
+    d_range = _bounds("d", d[train_idx])
+    x = (s - s_range[0]) / (s_range[1] - s_range[0]) * 2 - 1
+    t = (d - d_range[0]) / (d_range[1] - d_range[0]) * 2 - 1
+    x_tr, t_tr = x[train_idx], t[train_idx]
+    x_va, t_va = (x[val_idx], t[val_idx]) if n_val else (None, None)
+
+    scale = ((d_range[1] - d_range[0]) / 2) ** 2  # normalised MSE -> mm^2
+    runs = []
+    best = None
+    for r, seq in enumerate(init_seqs):
+        theta0 = nguyen_widrow(hidden, np.random.default_rng(seq))
+        res = levenberg_marquardt(theta0, x_tr, t_tr, hidden, x_va, t_va, cfg)
+        tr = float(np.mean((net_forward(res.theta, x_tr, hidden) - t_tr) ** 2))
+        va = float(np.mean((net_forward(res.theta, x_va, hidden) - t_va) ** 2)) if n_val else float("nan")
+        score = va if n_val else tr
+        runs.append(
+            {
+                "restart": r,
+                "best_epoch": res.best_epoch,
+                "epochs": res.epochs,
+                "stop_reason": res.stop_reason,
+                "train_mse_mm2": tr * scale,
+                "val_mse_mm2": va * scale,
+            }
+        )
+        if not np.isfinite(score):
+            continue
+        if best is None or score < best[0]:
+            best = (score, r, res)
+    if best is None:
+        raise RuntimeError("fit: every restart ended with a non-finite error")
+    _, r_best, res = best
+    w1, b1, w2, b2 = unpack(res.theta, hidden)
+    model = DepthModel(w1, b1, w2, b2, s_range, d_range)
+    model.fit_info_ = {
+        "method": "levenberg-marquardt (trainlm-style), mapminmax, Nguyen-Widrow init, validation early stopping",
+        "hidden": int(hidden),
+        "seed": int(seed),
+        "n_train": int(train_idx.size),
+        "n_val": int(n_val),
+        "settings": asdict(cfg),
+        "chosen_restart": int(r_best),
+        "best_epoch": int(res.best_epoch),
+        "epochs": int(res.epochs),
+        "stop_reason": res.stop_reason,
+        "train_mse_mm2": [v * scale for v in res.train_mse],
+        "val_mse_mm2": [v * scale for v in res.val_mse],
+        "restarts": runs,
+    }
+    return model
