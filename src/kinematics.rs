@@ -153,43 +153,62 @@ pub fn forward(
     net: &DepthNet,
     parallel: bool,
 ) -> Result<Cavity> {
+    let m = points.len();
+    let mut q = vec![0.0; 3 * m];
+    let mut depth = vec![0.0; m];
+    let mut s = vec![0.0; m];
+    forward_into(points, cfg, net, parallel, &mut q, &mut depth, &mut s)?;
+    Ok(Cavity {
+        points: q.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        depth,
+        s,
+    })
+}
+
+/// Forward kinematics written into caller-owned buffers: `q` row-major (M, 3), `depth` and `s` (M,).
+pub fn forward_into(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+    q: &mut [f64],
+    depth: &mut [f64],
+    s: &mut [f64],
+) -> Result<()> {
     check_points("pre_points", points)?;
+    let m = points.len();
+    if q.len() != 3 * m || depth.len() != m || s.len() != m {
+        return Err(CoreError::arg(
+            "out",
+            format!("buffers must hold M = {m} points"),
+        ));
+    }
     let v = cfg.direction;
     let c = cfg.center;
     let inv_vv = 1.0 / v.norm_squared();
-    let one = |p: &[f64; 3]| {
-        let (_, s, _) = axis_offset(p, &c, &v, inv_vv);
-        let d = net.value(s);
-        ([p[0] + d * v.x, p[1] + d * v.y, p[2] + d * v.z], d, s)
-    };
-    let m = points.len();
-    let mut out = Cavity {
-        points: vec![[0.0; 3]; m],
-        depth: vec![0.0; m],
-        s: vec![0.0; m],
+    let run = |pts: &[[f64; 3]], q: &mut [f64], dd: &mut [f64], ss: &mut [f64]| {
+        for (k, p) in pts.iter().enumerate() {
+            let (_, sk, _) = axis_offset(p, &c, &v, inv_vv);
+            let d = net.value(sk);
+            q[3 * k] = p[0] + d * v.x;
+            q[3 * k + 1] = p[1] + d * v.y;
+            q[3 * k + 2] = p[2] + d * v.z;
+            dd[k] = d;
+            ss[k] = sk;
+        }
     };
     if use_parallel(m, parallel) {
-        out.points
-            .par_iter_mut()
-            .zip(out.depth.par_iter_mut())
-            .zip(out.s.par_iter_mut())
-            .zip(points.par_iter())
-            .for_each(|(((q, d), s), p)| {
-                let r = one(p);
-                *q = r.0;
-                *d = r.1;
-                *s = r.2;
-            });
+        points
+            .par_chunks(CHUNK)
+            .zip(q.par_chunks_mut(3 * CHUNK))
+            .zip(depth.par_chunks_mut(CHUNK))
+            .zip(s.par_chunks_mut(CHUNK))
+            .for_each(|(((p, q), d), s)| run(p, q, d, s));
     } else {
-        for (k, p) in points.iter().enumerate() {
-            let r = one(p);
-            out.points[k] = r.0;
-            out.depth[k] = r.1;
-            out.s[k] = r.2;
-        }
+        run(points, q, depth, s);
     }
-    check_finite("predicted depth", &out.depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
-    Ok(out)
+    check_finite("predicted depth", depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
+    Ok(())
 }
 
 /// One point's 3x6 Jacobian block dq_k/dX, row-major.
@@ -229,22 +248,121 @@ pub fn jacobian(
     net: &DepthNet,
     parallel: bool,
 ) -> Result<Vec<[[f64; 6]; 3]>> {
+    let mut flat = vec![0.0; 18 * points.len()];
+    jacobian_into(points, cfg, net, parallel, &mut flat)?;
+    Ok(flat
+        .chunks_exact(18)
+        .map(|b| {
+            let mut o = [[0.0; 6]; 3];
+            for i in 0..3 {
+                o[i].copy_from_slice(&b[6 * i..6 * i + 6]);
+            }
+            o
+        })
+        .collect())
+}
+
+/// The Jacobian written into a caller-owned row-major (M, 3, 6) buffer.
+pub fn jacobian_into(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+    out: &mut [f64],
+) -> Result<()> {
     check_points("pre_points", points)?;
+    if out.len() != 18 * points.len() {
+        return Err(CoreError::arg(
+            "out",
+            format!("buffer must hold M x 18 = {} values", 18 * points.len()),
+        ));
+    }
     let v = cfg.direction;
     let c = cfg.center;
     let inv_vv = 1.0 / v.norm_squared();
-    let out: Vec<[[f64; 6]; 3]> = if use_parallel(points.len(), parallel) {
-        points
-            .par_iter()
-            .map(|p| jacobian_block(p, &c, &v, inv_vv, net))
-            .collect()
-    } else {
-        points
-            .iter()
-            .map(|p| jacobian_block(p, &c, &v, inv_vv, net))
-            .collect()
+    let run = |pts: &[[f64; 3]], o: &mut [f64]| {
+        for (p, blk) in pts.iter().zip(o.chunks_exact_mut(18)) {
+            let b = jacobian_block(p, &c, &v, inv_vv, net);
+            for i in 0..3 {
+                blk[6 * i..6 * i + 6].copy_from_slice(&b[i]);
+            }
+        }
     };
-    Ok(out)
+    if use_parallel(points.len(), parallel) {
+        points
+            .par_chunks(CHUNK)
+            .zip(out.par_chunks_mut(18 * CHUNK))
+            .for_each(|(p, o)| run(p, o));
+    } else {
+        run(points, out);
+    }
+    Ok(())
+}
+
+/// Forward kinematics and Jacobian in one pass (they share s, f and f'), into caller-owned
+/// buffers: `q` (M, 3), `depth` and `s` (M,), `jac` (M, 3, 6), all row-major.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_jacobian_into(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+    q: &mut [f64],
+    depth: &mut [f64],
+    s: &mut [f64],
+    jac: &mut [f64],
+) -> Result<()> {
+    check_points("pre_points", points)?;
+    let m = points.len();
+    if q.len() != 3 * m || depth.len() != m || s.len() != m || jac.len() != 18 * m {
+        return Err(CoreError::arg(
+            "out",
+            format!("buffers must hold M = {m} points"),
+        ));
+    }
+    let v = cfg.direction;
+    let c = cfg.center;
+    let inv_vv = 1.0 / v.norm_squared();
+    let run = |pts: &[[f64; 3]], q: &mut [f64], dd: &mut [f64], ss: &mut [f64], jj: &mut [f64]| {
+        for (k, p) in pts.iter().enumerate() {
+            let (e, sk, t) = axis_offset(p, &c, &v, inv_vv);
+            let (d, fp) = net.value_and_derivative(sk);
+            let eh = unit_or_zero(e, sk);
+            q[3 * k] = p[0] + d * v.x;
+            q[3 * k + 1] = p[1] + d * v.y;
+            q[3 * k + 2] = p[2] + d * v.z;
+            dd[k] = d;
+            ss[k] = sk;
+            let g = [
+                -fp * eh.x,
+                -fp * eh.y,
+                -fp * eh.z,
+                -fp * t * eh.x,
+                -fp * t * eh.y,
+                -fp * t * eh.z,
+            ];
+            let blk = &mut jj[18 * k..18 * k + 18];
+            for i in 0..3 {
+                for j in 0..6 {
+                    blk[6 * i + j] = v[i] * g[j];
+                }
+                blk[6 * i + 3 + i] += d;
+            }
+        }
+    };
+    if use_parallel(m, parallel) {
+        points
+            .par_chunks(CHUNK)
+            .zip(q.par_chunks_mut(3 * CHUNK))
+            .zip(depth.par_chunks_mut(CHUNK))
+            .zip(s.par_chunks_mut(CHUNK))
+            .zip(jac.par_chunks_mut(18 * CHUNK))
+            .for_each(|((((p, q), d), s), j)| run(p, q, d, s, j));
+    } else {
+        run(points, q, depth, s, jac);
+    }
+    check_finite("predicted depth", depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
+    Ok(())
 }
 
 /// Partial sums of the normal equations over a run of points.
@@ -542,6 +660,30 @@ mod tests {
         let ne1 = normal_equations(&pts, &a.points, &cfg, &n, true).unwrap();
         let ne2 = normal_equations(&pts, &a.points, &cfg, &n, true).unwrap();
         assert_eq!(ne1, ne2);
+    }
+
+    #[test]
+    fn fused_pass_equals_separate_calls() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = net(6, &mut rng);
+        let (pts, cfg) = setup(&mut rng, 300);
+        let m = pts.len();
+        let (mut q, mut d, mut s, mut j) = (
+            vec![0.0; 3 * m],
+            vec![0.0; m],
+            vec![0.0; m],
+            vec![0.0; 18 * m],
+        );
+        forward_jacobian_into(&pts, &cfg, &n, false, &mut q, &mut d, &mut s, &mut j).unwrap();
+        let fk = forward(&pts, &cfg, &n, false).unwrap();
+        let jac = jacobian(&pts, &cfg, &n, false).unwrap();
+        assert_eq!(fk.depth, d);
+        assert_eq!(fk.s, s);
+        let jflat: Vec<f64> = jac
+            .iter()
+            .flat_map(|b| b.iter().flatten().copied())
+            .collect();
+        assert_eq!(jflat, j);
     }
 
     #[test]

@@ -1,11 +1,12 @@
 import json
 
-import cavityplan
 import numpy as np
 import pytest
-from cavityplan import DepthModel, cavity_jacobian, normal_equations, predict_cavity
 from conftest import random_model
 from reference import depth_ref, fk_ref
+
+import cavityplan
+from cavityplan import DepthModel, cavity_jacobian, normal_equations, predict_cavity
 
 
 def random_config(rng, max_tilt_deg=60.0):
@@ -79,6 +80,17 @@ def test_jacobian_matches_central_differences(rng, hidden):
         scale = np.maximum(1.0, np.abs(J))
         rel = np.abs(J - Jfd) / scale
         assert rel.max() <= 1e-6, (trial, rel.max())
+
+
+def test_fused_forward_jacobian_equals_separate_calls(rng):
+    model = random_model(rng, 3)
+    pre = random_surface(rng, 500)
+    c, v = random_config(rng)
+    fused = predict_cavity(pre, c, v, model, jacobian=True)
+    plain = predict_cavity(pre, c, v, model)
+    np.testing.assert_array_equal(fused.points, plain.points)
+    np.testing.assert_array_equal(fused.jacobian, cavity_jacobian(pre, c, v, model))
+    assert plain.jacobian is None
 
 
 def test_jacobian_on_axis_uses_zero_subgradient(rng):
@@ -224,6 +236,10 @@ def test_core_rejects_bad_input_without_panicking():
         cavityplan._core.jacobian(np.zeros((3, 3)), np.zeros(3), np.zeros(3), net)
     with pytest.raises(ValueError, match="targets"):
         cavityplan._core.normal_equations(np.zeros((3, 3)), np.zeros((2, 3)), np.zeros(3), np.array([0, 0, -1.0]), net)
+    with pytest.raises(ValueError, match="targets"):
+        normal_equations(np.zeros((3, 3)), np.full((3, 3), np.nan), np.zeros(3), [0, 0, -1.0], DepthModel(**GOOD))
+    with pytest.raises(ValueError, match="pre_points"):
+        predict_cavity([[0, 0, None]], np.zeros(3), [0, 0, -1.0], DepthModel(**GOOD))
     with pytest.raises(TypeError, match="model"):
         predict_cavity(np.zeros((3, 3)), np.zeros(3), [0, 0, -1.0], "not a model")
 

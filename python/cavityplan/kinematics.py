@@ -11,7 +11,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
-from ._validate import as_float_array
 from .model import DepthModel
 
 #: Lever length L between laser origin p_o and centre p_c (mm); s does not depend on it.
@@ -28,6 +27,8 @@ class PredictedCavity:
     depth: np.ndarray
     #: Distance of p_k to the beam axis through p_c, shape (M,).
     s: np.ndarray
+    #: dq_k/dX, shape (M, 3, 6), when asked for with ``jacobian=True``.
+    jacobian: np.ndarray | None = None
 
 
 def _model(model) -> DepthModel:
@@ -36,16 +37,21 @@ def _model(model) -> DepthModel:
     return model
 
 
+def _f64(value, arg: str) -> np.ndarray:
+    # Only the dtype is settled here; the core checks shapes and finiteness and names the argument.
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{arg}: expected an array of numbers ({exc})") from None
+
+
 def _inputs(pre_points, center, direction):
-    p = as_float_array("pre_points", pre_points, ndim=2, shape=(None, 3))
-    if p.shape[0] == 0:
-        raise ValueError("pre_points: expected (M, 3) with M >= 1, got (0, 3)")
-    c = as_float_array("center", center, ndim=1, shape=(3,))
-    v = as_float_array("direction", direction, ndim=1, shape=(3,))
-    return p, c, v
+    return _f64(pre_points, "pre_points"), _f64(center, "center"), _f64(direction, "direction")
 
 
-def predict_cavity(pre_points, center, direction, model, *, parallel: bool = True) -> PredictedCavity:
+def predict_cavity(
+    pre_points, center, direction, model, *, jacobian: bool = False, parallel: bool = True
+) -> PredictedCavity:
     """Predicted post-ablation surface of one shot.
 
     Parameters
@@ -57,12 +63,15 @@ def predict_cavity(pre_points, center, direction, model, *, parallel: bool = Tru
     direction : array_like, shape (3,)
         Incident vector v_c (into the tissue; need not be unit: q scales with |v_c|).
     model : DepthModel
+    jacobian : bool
+        Also return dq/dX (M, 3, 6) from the same pass (cheaper than a second call).
     parallel : bool
         Let large M (>= 32768) use all cores.
 
     Returns
     -------
-    PredictedCavity with ``points`` (M, 3), ``depth`` (M,) and ``s`` (M,).
+    PredictedCavity with ``points`` (M, 3), ``depth`` (M,), ``s`` (M,) and, if asked,
+    ``jacobian`` (M, 3, 6).
 
     Raises
     ------
@@ -72,7 +81,11 @@ def predict_cavity(pre_points, center, direction, model, *, parallel: bool = Tru
         ``model`` is not a DepthModel.
     """
     p, c, v = _inputs(pre_points, center, direction)
-    q, d, s = _core.forward(p, c, v, _model(model)._net, parallel)
+    net = _model(model)._net
+    if jacobian:
+        q, d, s, jac = _core.forward_jacobian(p, c, v, net, parallel)
+        return PredictedCavity(points=q, depth=d, s=s, jacobian=jac)
+    q, d, s = _core.forward(p, c, v, net, parallel)
     return PredictedCavity(points=q, depth=d, s=s)
 
 
@@ -99,5 +112,4 @@ def normal_equations(pre_points, targets, center, direction, model, *, parallel:
         F.
     """
     p, c, v = _inputs(pre_points, center, direction)
-    t = as_float_array("targets", targets, ndim=2, shape=(p.shape[0], 3))
-    return _core.normal_equations(p, t, c, v, _model(model)._net, parallel)
+    return _core.normal_equations(p, _f64(targets, "targets"), c, v, _model(model)._net, parallel)

@@ -6,6 +6,7 @@
 //! `RuntimeError` so that no `PanicException` reaches Python.
 
 use crate::error::CoreError;
+use numpy::ndarray::Ix2;
 use numpy::PyReadonlyArrayDyn;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -61,13 +62,14 @@ fn shape_str(shape: &[usize]) -> String {
 }
 
 /// An (M, 3) float64 array as rows; checks shape and finiteness, naming `arg`.
+/// A C-contiguous array is read as one slice; any other layout goes through a 2-D view.
 pub fn points(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 3]>> {
     let v = a.as_array();
-    let sh = v.shape();
+    let sh = v.shape().to_vec();
     if sh.len() != 2 || sh[1] != 3 {
         return Err(PyValueError::new_err(format!(
             "{arg}: expected (M, 3), got {}",
-            shape_str(sh)
+            shape_str(&sh)
         )));
     }
     if sh[0] == 0 {
@@ -75,15 +77,23 @@ pub fn points(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 
             "{arg}: expected (M, 3) with M >= 1, got (0, 3)"
         )));
     }
-    let mut out = Vec::with_capacity(sh[0]);
-    for (k, row) in v.outer_iter().enumerate() {
-        let p = [row[0], row[1], row[2]];
-        if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: row {k} holds a non-finite value {p:?}"
-            )));
+    let out: Vec<[f64; 3]> = match v.as_slice() {
+        Some(flat) => flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        None => {
+            let v2 = v
+                .into_dimensionality::<Ix2>()
+                .map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))?;
+            v2.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect()
         }
-        out.push(p);
+    };
+    if let Some(k) = out
+        .iter()
+        .position(|p| !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()))
+    {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: row {k} holds a non-finite value {:?}",
+            out[k]
+        )));
     }
     Ok(out)
 }

@@ -33,15 +33,26 @@ fn forward<'py>(
     let pts = points("pre_points", &pre_points)?;
     let cfg = config(&center, &direction)?;
     let n = &net.inner;
-    let cav = detached(py, || kinematics::forward(&pts, &cfg, n, parallel))?;
     let m = pts.len();
-    let q = Array2::from_shape_vec((m, 3), cav.points.into_iter().flatten().collect())
-        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
-    Ok((
-        q.into_pyarray(py),
-        Array1::from(cav.depth).into_pyarray(py),
-        Array1::from(cav.s).into_pyarray(py),
-    ))
+    let mut q = Array2::<f64>::zeros((m, 3));
+    let mut d = Array1::<f64>::zeros(m);
+    let mut s = Array1::<f64>::zeros(m);
+    {
+        // Freshly allocated standard-layout arrays: their slices always exist.
+        let (qs, ds, ss) = (slice_mut(&mut q)?, slice_mut(&mut d)?, slice_mut(&mut s)?);
+        detached(py, || {
+            kinematics::forward_into(&pts, &cfg, n, parallel, qs, ds, ss)
+        })?;
+    }
+    Ok((q.into_pyarray(py), d.into_pyarray(py), s.into_pyarray(py)))
+}
+
+fn slice_mut<D: numpy::ndarray::Dimension>(
+    a: &mut numpy::ndarray::Array<f64, D>,
+) -> PyResult<&mut [f64]> {
+    a.as_slice_mut().ok_or_else(|| {
+        pyo3::exceptions::PyRuntimeError::new_err("internal error: non-contiguous output buffer")
+    })
 }
 
 /// jacobian(pre_points, center, direction, net, parallel) -> (M, 3, 6), columns (p_c x,y,z, v_c x,y,z)
@@ -58,15 +69,53 @@ fn jacobian<'py>(
     let pts = points("pre_points", &pre_points)?;
     let cfg = config(&center, &direction)?;
     let n = &net.inner;
-    let jac = detached(py, || kinematics::jacobian(&pts, &cfg, n, parallel))?;
+    let mut jac = Array3::<f64>::zeros((pts.len(), 3, 6));
+    {
+        let out = slice_mut(&mut jac)?;
+        detached(py, || {
+            kinematics::jacobian_into(&pts, &cfg, n, parallel, out)
+        })?;
+    }
+    Ok(jac.into_pyarray(py))
+}
+
+/// forward_jacobian(pre_points, center, direction, net, parallel) -> (q, d, s, J (M, 3, 6)) in one pass
+#[pyfunction]
+#[pyo3(signature = (pre_points, center, direction, net, parallel = true))]
+#[allow(clippy::type_complexity)]
+fn forward_jacobian<'py>(
+    py: Python<'py>,
+    pre_points: PyReadonlyArrayDyn<'py, f64>,
+    center: PyReadonlyArrayDyn<'py, f64>,
+    direction: PyReadonlyArrayDyn<'py, f64>,
+    net: &PyDepthNet,
+    parallel: bool,
+) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>, Bound<'py, PyArray3<f64>>)> {
+    let pts = points("pre_points", &pre_points)?;
+    let cfg = config(&center, &direction)?;
+    let n = &net.inner;
     let m = pts.len();
-    let flat: Vec<f64> = jac
-        .into_iter()
-        .flat_map(|b| b.into_iter().flatten())
-        .collect();
-    let a = Array3::from_shape_vec((m, 3, 6), flat)
-        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
-    Ok(a.into_pyarray(py))
+    let mut q = Array2::<f64>::zeros((m, 3));
+    let mut d = Array1::<f64>::zeros(m);
+    let mut s = Array1::<f64>::zeros(m);
+    let mut jac = Array3::<f64>::zeros((m, 3, 6));
+    {
+        let (qs, ds, ss, js) = (
+            slice_mut(&mut q)?,
+            slice_mut(&mut d)?,
+            slice_mut(&mut s)?,
+            slice_mut(&mut jac)?,
+        );
+        detached(py, || {
+            kinematics::forward_jacobian_into(&pts, &cfg, n, parallel, qs, ds, ss, js)
+        })?;
+    }
+    Ok((
+        q.into_pyarray(py),
+        d.into_pyarray(py),
+        s.into_pyarray(py),
+        jac.into_pyarray(py),
+    ))
 }
 
 /// normal_equations(pre_points, targets, center, direction, net, parallel) -> (J^T J (6,6), J^T r (6,), F)
@@ -97,6 +146,7 @@ fn normal_equations<'py>(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(forward, m)?)?;
     m.add_function(wrap_pyfunction!(jacobian, m)?)?;
+    m.add_function(wrap_pyfunction!(forward_jacobian, m)?)?;
     m.add_function(wrap_pyfunction!(normal_equations, m)?)?;
     Ok(())
 }
