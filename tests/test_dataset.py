@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from cavityplan import DepthModel, predict_cavity
 from cavityplan.dataset import (
     CavityDataset,

@@ -2,6 +2,9 @@
 
 import numpy as np
 import pytest
+from reference import depth_ref
+from scipy.optimize import least_squares
+
 from cavityplan import DepthModel
 from cavityplan.fitting import (
     LMSettings,
@@ -11,8 +14,6 @@ from cavityplan.fitting import (
     nguyen_widrow,
     unpack,
 )
-from reference import depth_ref
-from scipy.optimize import least_squares
 
 TIGHT = LMSettings(min_grad=1e-14, epochs=2000)
 
