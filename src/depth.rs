@@ -16,18 +16,53 @@
 use crate::error::{check_finite, CoreError, Result};
 use serde::{Deserialize, Serialize};
 
-/// tanh through one `exp` (about twice as fast as libm's `tanh`, within 1e-15 relative):
-/// tanh z = sign(z) (1 - e) / (1 + e) with e = exp(-2|z|), which has no cancellation for
-/// |z| >= 0.25; below that libm's `tanh` keeps full relative accuracy near 0.
+/// expm1(x) for x in [-80, 0], branch-free so that loops over it vectorise.
+///
+/// Cody-Waite reduction x = k ln2 + r with |r| <= ln2/2, expm1(r) by its Taylor
+/// series to degree 14 (truncation below 1e-17 relative), and
+/// expm1(x) = 2^k expm1(r) + (2^k - 1), which is exact for k = 0 and has no
+/// cancellation otherwise. 2^k is built from the bits of k + 1023.
+#[inline(always)]
+fn expm1_nonpositive(x: f64) -> f64 {
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52: adding it rounds to an integer
+    const BIAS: f64 = 4_503_599_627_370_496.0 + 1023.0; // 2^52 + exponent bias
+    let kf = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - kf * LN2_HI) - kf * LN2_LO;
+    let mut p = 1.0 / 87_178_291_200.0; // 1/14!
+    p = p * r + 1.0 / 6_227_020_800.0;
+    p = p * r + 1.0 / 479_001_600.0;
+    p = p * r + 1.0 / 39_916_800.0;
+    p = p * r + 1.0 / 3_628_800.0;
+    p = p * r + 1.0 / 362_880.0;
+    p = p * r + 1.0 / 40_320.0;
+    p = p * r + 1.0 / 5_040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    let em_r = p * r;
+    let two_k = f64::from_bits((kf + BIAS).to_bits() << 52);
+    two_k * em_r + (two_k - 1.0)
+}
+
+/// tanh within a few ulp of libm's, branch-free (vectorisable) and about twice as fast:
+/// tanh |z| = -m / (2 + m) with m = expm1(-2|z|) in (-1, 0], so neither part cancels.
+/// |z| is capped at 40, beyond which tanh is 1 to double precision; NaN stays NaN.
 #[inline(always)]
 pub fn tanh_fast(z: f64) -> f64 {
     let a = z.abs();
-    if a < 0.25 {
-        return z.tanh();
-    }
-    let e = (-2.0 * a).exp();
-    ((1.0 - e) / (1.0 + e)).copysign(z)
+    let a = if a > 40.0 { 40.0 } else { a };
+    let m = expm1_nonpositive(-2.0 * a);
+    (-m / (2.0 + m)).copysign(z)
 }
+
+/// Points per block of the vectorised evaluation.
+pub const BLOCK: usize = 64;
 
 /// A validated depth network. Immutable once built; `Send + Sync`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -165,6 +200,40 @@ impl DepthNet {
         (self.dy * y + self.oy, self.dy * self.sx * dydx)
     }
 
+    /// f(s) and df/ds over a slice, into `d` and `fp` (same length as `s`).
+    /// Evaluates hidden unit by hidden unit over blocks of points so that the loops vectorise;
+    /// gives the same numbers as [`DepthNet::value_and_derivative`] to rounding.
+    pub fn eval_into(&self, s: &[f64], d: &mut [f64], fp: &mut [f64]) {
+        let mut x = [0.0; BLOCK];
+        for ((sb, db), gb) in s
+            .chunks(BLOCK)
+            .zip(d.chunks_mut(BLOCK))
+            .zip(fp.chunks_mut(BLOCK))
+        {
+            let n = sb.len();
+            let x = &mut x[..n];
+            for i in 0..n {
+                x[i] = self.sx * sb[i] + self.ox;
+                db[i] = self.b2;
+                gb[i] = 0.0;
+            }
+            for h in 0..self.w1.len() {
+                let (w1, b1, w2) = (self.w1[h], self.b1[h], self.w2[h]);
+                let w21 = w2 * w1;
+                for i in 0..n {
+                    let t = tanh_fast(w1 * x[i] + b1);
+                    db[i] += w2 * t;
+                    gb[i] += w21 * (1.0 - t * t);
+                }
+            }
+            let gs = self.dy * self.sx;
+            for i in 0..n {
+                db[i] = self.dy * db[i] + self.oy;
+                gb[i] *= gs;
+            }
+        }
+    }
+
     /// df/ds, mm per mm.
     #[inline]
     pub fn derivative(&self, s: f64) -> f64 {
@@ -214,14 +283,32 @@ mod tests {
     }
 
     #[test]
+    fn eval_into_equals_scalar_path() {
+        let n = net();
+        let s: Vec<f64> = (0..150).map(|i| -0.5 + 0.017 * i as f64).collect();
+        let (mut d, mut g) = (vec![0.0; s.len()], vec![0.0; s.len()]);
+        n.eval_into(&s, &mut d, &mut g);
+        for i in 0..s.len() {
+            let (a, b) = n.value_and_derivative(s[i]);
+            assert!((a - d[i]).abs() <= 1e-15 * (1.0 + a.abs()));
+            assert!((b - g[i]).abs() <= 1e-14 * (1.0 + b.abs()));
+        }
+    }
+
+    #[test]
     fn tanh_fast_matches_libm() {
         let mut worst: f64 = 0.0;
-        for i in 0..200_001 {
-            let z = -40.0 + 80.0 * i as f64 / 200_000.0;
+        for i in 0..400_001 {
+            let z = -45.0 + 90.0 * i as f64 / 400_000.0;
             let (a, b) = (z.tanh(), tanh_fast(z));
             if a != 0.0 {
                 worst = worst.max(((a - b) / a).abs());
             }
+        }
+        for k in 1..300 {
+            let z = 10f64.powf(-(k as f64) / 10.0); // tiny arguments: relative accuracy near 0
+            let (a, b) = (z.tanh(), tanh_fast(z));
+            worst = worst.max(((a - b) / a).abs());
         }
         assert!(worst <= 2e-15, "worst relative error {worst:e}");
         assert_eq!(tanh_fast(1e3), 1.0);

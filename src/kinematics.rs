@@ -24,7 +24,7 @@
 //! Each 3x6 block is a rank-one term plus d [0 | I], so the Gauss-Newton
 //! products J^T J and J^T r are accumulated in one O(M) pass without building J.
 
-use crate::depth::DepthNet;
+use crate::depth::{DepthNet, BLOCK};
 use crate::error::{check_finite, CoreError, Result};
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use rayon::prelude::*;
@@ -119,26 +119,60 @@ pub fn check_points(arg: &str, points: &[[f64; 3]]) -> Result<()> {
     Ok(())
 }
 
-/// Per-point geometry: (e, s, t) with e = P(p - p_c), s = |e|, t = v.(p - p_c)/|v|^2.
-#[inline(always)]
-fn axis_offset(
-    p: &[f64; 3],
-    c: &Vector3<f64>,
-    v: &Vector3<f64>,
-    inv_vv: f64,
-) -> (Vector3<f64>, f64, f64) {
-    let a = Vector3::new(p[0] - c.x, p[1] - c.y, p[2] - c.z);
-    let t = v.dot(&a) * inv_vv;
-    let e = a - v * t;
-    (e, e.norm(), t)
+/// Per-point quantities of one block of points (at most [`BLOCK`]), structure-of-arrays
+/// so that the loops over points vectorise: e_hat = P(p - p_c)/s (zero on the axis), s, t,
+/// d = f(s) and f'(s).
+struct Block {
+    n: usize,
+    ex: [f64; BLOCK],
+    ey: [f64; BLOCK],
+    ez: [f64; BLOCK],
+    s: [f64; BLOCK],
+    t: [f64; BLOCK],
+    d: [f64; BLOCK],
+    fp: [f64; BLOCK],
 }
 
-#[inline(always)]
-fn unit_or_zero(e: Vector3<f64>, s: f64) -> Vector3<f64> {
-    if s > S_EPS {
-        e / s
-    } else {
-        Vector3::zeros()
+impl Block {
+    fn new() -> Self {
+        Block {
+            n: 0,
+            ex: [0.0; BLOCK],
+            ey: [0.0; BLOCK],
+            ez: [0.0; BLOCK],
+            s: [0.0; BLOCK],
+            t: [0.0; BLOCK],
+            d: [0.0; BLOCK],
+            fp: [0.0; BLOCK],
+        }
+    }
+
+    /// Fills the block from `pts` (at most BLOCK points): geometry, then f and f' for all.
+    #[inline(always)]
+    fn fill(
+        &mut self,
+        pts: &[[f64; 3]],
+        c: &Vector3<f64>,
+        v: &Vector3<f64>,
+        inv_vv: f64,
+        net: &DepthNet,
+    ) {
+        let n = pts.len();
+        self.n = n;
+        for i in 0..n {
+            let p = &pts[i];
+            let (ax, ay, az) = (p[0] - c.x, p[1] - c.y, p[2] - c.z);
+            let t = (v.x * ax + v.y * ay + v.z * az) * inv_vv;
+            let (ex, ey, ez) = (ax - t * v.x, ay - t * v.y, az - t * v.z);
+            let s = (ex * ex + ey * ey + ez * ez).sqrt();
+            let inv = if s > S_EPS { 1.0 / s } else { 0.0 };
+            self.ex[i] = ex * inv;
+            self.ey[i] = ey * inv;
+            self.ez[i] = ez * inv;
+            self.s[i] = s;
+            self.t[i] = t;
+        }
+        net.eval_into(&self.s[..n], &mut self.d[..n], &mut self.fp[..n]);
     }
 }
 
@@ -187,14 +221,22 @@ pub fn forward_into(
     let c = cfg.center;
     let inv_vv = 1.0 / v.norm_squared();
     let run = |pts: &[[f64; 3]], q: &mut [f64], dd: &mut [f64], ss: &mut [f64]| {
-        for (k, p) in pts.iter().enumerate() {
-            let (_, sk, _) = axis_offset(p, &c, &v, inv_vv);
-            let d = net.value(sk);
-            q[3 * k] = p[0] + d * v.x;
-            q[3 * k + 1] = p[1] + d * v.y;
-            q[3 * k + 2] = p[2] + d * v.z;
-            dd[k] = d;
-            ss[k] = sk;
+        let mut b = Block::new();
+        for (((pb, qb), db), sb) in pts
+            .chunks(BLOCK)
+            .zip(q.chunks_mut(3 * BLOCK))
+            .zip(dd.chunks_mut(BLOCK))
+            .zip(ss.chunks_mut(BLOCK))
+        {
+            b.fill(pb, &c, &v, inv_vv, net);
+            for i in 0..b.n {
+                let d = b.d[i];
+                qb[3 * i] = pb[i][0] + d * v.x;
+                qb[3 * i + 1] = pb[i][1] + d * v.y;
+                qb[3 * i + 2] = pb[i][2] + d * v.z;
+            }
+            db.copy_from_slice(&b.d[..b.n]);
+            sb.copy_from_slice(&b.s[..b.n]);
         }
     };
     if use_parallel(m, parallel) {
@@ -209,36 +251,6 @@ pub fn forward_into(
     }
     check_finite("predicted depth", depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
     Ok(())
-}
-
-/// One point's 3x6 Jacobian block dq_k/dX, row-major.
-#[inline(always)]
-fn jacobian_block(
-    p: &[f64; 3],
-    c: &Vector3<f64>,
-    v: &Vector3<f64>,
-    inv_vv: f64,
-    net: &DepthNet,
-) -> [[f64; 6]; 3] {
-    let (e, s, t) = axis_offset(p, c, v, inv_vv);
-    let (d, fp) = net.value_and_derivative(s);
-    let eh = unit_or_zero(e, s);
-    let g = [
-        -fp * eh.x,
-        -fp * eh.y,
-        -fp * eh.z,
-        -fp * t * eh.x,
-        -fp * t * eh.y,
-        -fp * t * eh.z,
-    ];
-    let mut b = [[0.0; 6]; 3];
-    for i in 0..3 {
-        for j in 0..6 {
-            b[i][j] = v[i] * g[j];
-        }
-        b[i][3 + i] += d;
-    }
-    b
 }
 
 /// The full Jacobian dq/dX, one 3x6 block per point (columns p_c x, y, z, v_c x, y, z).
@@ -281,10 +293,11 @@ pub fn jacobian_into(
     let c = cfg.center;
     let inv_vv = 1.0 / v.norm_squared();
     let run = |pts: &[[f64; 3]], o: &mut [f64]| {
-        for (p, blk) in pts.iter().zip(o.chunks_exact_mut(18)) {
-            let b = jacobian_block(p, &c, &v, inv_vv, net);
-            for i in 0..3 {
-                blk[6 * i..6 * i + 6].copy_from_slice(&b[i]);
+        let mut b = Block::new();
+        for (pb, ob) in pts.chunks(BLOCK).zip(o.chunks_mut(18 * BLOCK)) {
+            b.fill(pb, &c, &v, inv_vv, net);
+            for i in 0..b.n {
+                write_block(&b, i, &v, &mut ob[18 * i..18 * i + 18]);
             }
         }
     };
@@ -297,6 +310,26 @@ pub fn jacobian_into(
         run(points, out);
     }
     Ok(())
+}
+
+/// Writes point i's 3x6 block v G^T + d [0 | I], G = -f' (e_hat, t e_hat), row-major.
+#[inline(always)]
+fn write_block(b: &Block, i: usize, v: &Vector3<f64>, out: &mut [f64]) {
+    let (fp, t, d) = (b.fp[i], b.t[i], b.d[i]);
+    let g = [
+        -fp * b.ex[i],
+        -fp * b.ey[i],
+        -fp * b.ez[i],
+        -fp * t * b.ex[i],
+        -fp * t * b.ey[i],
+        -fp * t * b.ez[i],
+    ];
+    for r in 0..3 {
+        for j in 0..6 {
+            out[6 * r + j] = v[r] * g[j];
+        }
+        out[6 * r + 3 + r] += d;
+    }
 }
 
 /// Forward kinematics and Jacobian in one pass (they share s, f and f'), into caller-owned
@@ -324,30 +357,24 @@ pub fn forward_jacobian_into(
     let c = cfg.center;
     let inv_vv = 1.0 / v.norm_squared();
     let run = |pts: &[[f64; 3]], q: &mut [f64], dd: &mut [f64], ss: &mut [f64], jj: &mut [f64]| {
-        for (k, p) in pts.iter().enumerate() {
-            let (e, sk, t) = axis_offset(p, &c, &v, inv_vv);
-            let (d, fp) = net.value_and_derivative(sk);
-            let eh = unit_or_zero(e, sk);
-            q[3 * k] = p[0] + d * v.x;
-            q[3 * k + 1] = p[1] + d * v.y;
-            q[3 * k + 2] = p[2] + d * v.z;
-            dd[k] = d;
-            ss[k] = sk;
-            let g = [
-                -fp * eh.x,
-                -fp * eh.y,
-                -fp * eh.z,
-                -fp * t * eh.x,
-                -fp * t * eh.y,
-                -fp * t * eh.z,
-            ];
-            let blk = &mut jj[18 * k..18 * k + 18];
-            for i in 0..3 {
-                for j in 0..6 {
-                    blk[6 * i + j] = v[i] * g[j];
-                }
-                blk[6 * i + 3 + i] += d;
+        let mut b = Block::new();
+        for ((((pb, qb), db), sb), jb) in pts
+            .chunks(BLOCK)
+            .zip(q.chunks_mut(3 * BLOCK))
+            .zip(dd.chunks_mut(BLOCK))
+            .zip(ss.chunks_mut(BLOCK))
+            .zip(jj.chunks_mut(18 * BLOCK))
+        {
+            b.fill(pb, &c, &v, inv_vv, net);
+            for i in 0..b.n {
+                let d = b.d[i];
+                qb[3 * i] = pb[i][0] + d * v.x;
+                qb[3 * i + 1] = pb[i][1] + d * v.y;
+                qb[3 * i + 2] = pb[i][2] + d * v.z;
+                write_block(&b, i, &v, &mut jb[18 * i..18 * i + 18]);
             }
+            db.copy_from_slice(&b.d[..b.n]);
+            sb.copy_from_slice(&b.s[..b.n]);
         }
     };
     if use_parallel(m, parallel) {
@@ -410,36 +437,39 @@ fn accumulate(
 ) -> Accum {
     let inv_vv = 1.0 / v.norm_squared();
     let mut acc = Accum::zero();
-    for (p, qs) in points.iter().zip(targets.iter()) {
-        let (e, s, t) = axis_offset(p, c, v, inv_vv);
-        let (d, fp) = net.value_and_derivative(s);
-        let eh = unit_or_zero(e, s);
-        let r = Vector3::new(
-            p[0] + d * v.x - qs[0],
-            p[1] + d * v.y - qs[1],
-            p[2] + d * v.z - qs[2],
-        );
-        let w = fp * fp;
-        let ee = eh * eh.transpose() * w;
-        acc.a1 += ee;
-        acc.a2 += ee * t;
-        acc.a3 += ee * (t * t);
-        let g = Vector6::new(
-            -fp * eh.x,
-            -fp * eh.y,
-            -fp * eh.z,
-            -fp * t * eh.x,
-            -fp * t * eh.y,
-            -fp * t * eh.z,
-        );
-        acc.gsum += g * d;
-        acc.d2 += d * d;
-        let vr = v.dot(&r);
-        acc.jtr += g * vr;
-        acc.jtr[3] += d * r.x;
-        acc.jtr[4] += d * r.y;
-        acc.jtr[5] += d * r.z;
-        acc.cost += r.norm_squared();
+    let mut b = Block::new();
+    for (pb, tb) in points.chunks(BLOCK).zip(targets.chunks(BLOCK)) {
+        b.fill(pb, c, v, inv_vv, net);
+        for i in 0..b.n {
+            let (p, qs) = (&pb[i], &tb[i]);
+            let (d, fp, t) = (b.d[i], b.fp[i], b.t[i]);
+            let eh = Vector3::new(b.ex[i], b.ey[i], b.ez[i]);
+            let r = Vector3::new(
+                p[0] + d * v.x - qs[0],
+                p[1] + d * v.y - qs[1],
+                p[2] + d * v.z - qs[2],
+            );
+            let ee = eh * eh.transpose() * (fp * fp);
+            acc.a1 += ee;
+            acc.a2 += ee * t;
+            acc.a3 += ee * (t * t);
+            let g = Vector6::new(
+                -fp * eh.x,
+                -fp * eh.y,
+                -fp * eh.z,
+                -fp * t * eh.x,
+                -fp * t * eh.y,
+                -fp * t * eh.z,
+            );
+            acc.gsum += g * d;
+            acc.d2 += d * d;
+            let vr = v.dot(&r);
+            acc.jtr += g * vr;
+            acc.jtr[3] += d * r.x;
+            acc.jtr[4] += d * r.y;
+            acc.jtr[5] += d * r.z;
+            acc.cost += r.norm_squared();
+        }
     }
     acc
 }
@@ -518,15 +548,18 @@ pub fn cost_unchecked(
     let inv_vv = 1.0 / v.norm_squared();
     let part = |ps: &[[f64; 3]], qs: &[[f64; 3]]| -> f64 {
         let mut f = 0.0;
-        for (p, q) in ps.iter().zip(qs.iter()) {
-            let (_, s, _) = axis_offset(p, &c, &v, inv_vv);
-            let d = net.value(s);
-            let r = Vector3::new(
-                p[0] + d * v.x - q[0],
-                p[1] + d * v.y - q[1],
-                p[2] + d * v.z - q[2],
-            );
-            f += r.norm_squared();
+        let mut b = Block::new();
+        for (pb, tb) in ps.chunks(BLOCK).zip(qs.chunks(BLOCK)) {
+            b.fill(pb, &c, &v, inv_vv, net);
+            for i in 0..b.n {
+                let (p, q, d) = (&pb[i], &tb[i], b.d[i]);
+                let (rx, ry, rz) = (
+                    p[0] + d * v.x - q[0],
+                    p[1] + d * v.y - q[1],
+                    p[2] + d * v.z - q[2],
+                );
+                f += rx * rx + ry * ry + rz * rz;
+            }
         }
         f
     };

@@ -6,6 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from cavityplan.oct import ScanFormatError, read_dataset, read_scan, validate_scan, write_scan
 
 SPACING = dict(lateral_spacing_mm=0.01, axial_spacing_mm=0.005, bscan_spacing_mm=0.02)
