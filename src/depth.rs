@@ -25,8 +25,8 @@ use serde::{Deserialize, Serialize};
 #[inline(always)]
 fn expm1_nonpositive(x: f64) -> f64 {
     const LOG2E: f64 = std::f64::consts::LOG2_E;
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // fdlibm ln2_hi: k * LN2_HI is exact
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // ln2 - LN2_HI
     const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52: adding it rounds to an integer
     const BIAS: f64 = 4_503_599_627_370_496.0 + 1023.0; // 2^52 + exponent bias
     let kf = (x * LOG2E + ROUND) - ROUND;
