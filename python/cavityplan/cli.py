@@ -24,11 +24,43 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    """Simulate (unless --data), reconstruct, fit, Table I, Table II, figures."""
+    from .experiments.reproduce import print_summary, reproduce
+
+    record = reproduce(
+        args.out,
+        args.data,
+        quick=args.quick,
+        overwrite=args.overwrite,
+        seed=args.seed,
+        method=args.method,
+        table2=not args.no_table2,
+        progress=not args.no_progress,
+    )
+    print_summary(record, args.out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cavityplan", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="predict one cavity with a built-in model")
     d.set_defaults(func=_demo)
+    r = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's Tables I and II end to end (simulates the default dataset unless --data)",
+        description=_reproduce.__doc__,
+    )
+    r.add_argument("--data", metavar="DATASET", help="dataset folder with dataset.json (default: simulate one into DIR/dataset)")
+    r.add_argument("--out", metavar="DIR", default="reproduce", help="output folder (default: ./reproduce); must be new or empty")
+    r.add_argument("--quick", action="store_true", help="simulate the small quick dataset (about a minute in all)")
+    r.add_argument("--overwrite", action="store_true", help="replace the outputs of a previous reproduce run in DIR")
+    r.add_argument("--seed", type=int, default=0, help="seed of the simulation, sampling, fits and planner protocol")
+    r.add_argument("--method", default="robust", help="OCT surface detector: robust (default) or argmax (the paper's)")
+    r.add_argument("--no-table2", action="store_true", help="skip the planner experiment")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.set_defaults(func=_reproduce)
     return p
 
 

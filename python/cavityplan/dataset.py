@@ -23,7 +23,10 @@ For one reconstructed cavity with a known unit incident vector v_c:
    the point lies on the surface. s_k = |P(p_k - p_c)| does not depend on where
    along the axis p_c sits; lifting it to the surface makes p_c a valid
    ablation centre for the planner and for :func:`cavityplan.predict_cavity`.
-4. **s per point** from the core forward kinematics
+4. Optionally (``roi_radius``) the tuples are drawn from every reconstructed point
+   within that distance of the beam axis (cavity and undisturbed surroundings),
+   so that the fitted network learns d ~ 0 at the edge of the volumetric ROI.
+5. **s per point** from the core forward kinematics
    (:func:`cavityplan.predict_cavity` returns s for any model), and **660
    points** sampled uniformly at random without replacement (seeded per cavity).
 
@@ -264,9 +267,10 @@ class ProcessedCavity:
     center : ndarray (3,)
         Estimated laser centre p_c on the local pre-surface (see the module docstring).
     points : ndarray (K, 3)
-        All cavity points.
+        The points the tuples are drawn from: the cavity points, or with
+        ``roi_radius`` every point within that distance of the beam axis.
     depth, s : ndarray (K,)
-        Depth of cut and distance to the beam axis of every cavity point.
+        Depth of cut and distance to the beam axis of each of those points.
     sample : ndarray (n,)
         Indices of the sampled points (sorted).
     """
@@ -298,6 +302,7 @@ def process_cavity(
     surface: str = "plane",
     top_fraction: float = TOP_FRACTION,
     center=None,
+    roi_radius: float | None = None,
 ) -> ProcessedCavity:
     """Runs spec section 6 on one cavity.
 
@@ -319,6 +324,12 @@ def process_cavity(
         Share of the deepest points that locate the laser centre.
     center : array_like (3,), optional
         A known laser centre; skips the top-15 % estimate (it is still lifted to the surface).
+    roi_radius : float, optional
+        When given, the tuples come from every point (cavity and surroundings) within
+        this distance (mm) of the beam axis through the estimated centre, not from the
+        segmented cavity alone: the network then also sees the undisturbed surface
+        (d ~ 0) at the edge of the volumetric ROI instead of extrapolating there. The
+        centre is still estimated from the cavity points only.
 
     Raises
     ------
@@ -350,6 +361,17 @@ def process_cavity(
         m = as_float_array("center", center, ndim=1, shape=(3,))
     p_c = surf.lift(m, v)
     s = predict_cavity(pts, p_c, v, _AXIS_MODEL).s
+    if roi_radius is not None:
+        if not (np.isfinite(roi_radius) and roi_radius > 0):
+            raise ValueError(f"roi_radius: expected a value > 0 mm, got {roi_radius!r}")
+        sur = as_float_array("surround_points", surround_points, ndim=2, shape=(None, 3))
+        s_sur = predict_cavity(sur, p_c, v, _AXIS_MODEL).s
+        keep_c, keep_s = s <= roi_radius, s_sur <= roi_radius
+        pts = np.concatenate([pts[keep_c], sur[keep_s]])
+        s = np.concatenate([s[keep_c], s_sur[keep_s]])
+        depth = np.abs(surf.ray_parameter(pts, v))
+        if pts.shape[0] < n_samples:
+            raise ValueError(f"roi_radius: only {pts.shape[0]} points within {roi_radius} mm of the beam axis; need {n_samples}")
     rng = np.random.default_rng(seed)
     sample = np.sort(rng.choice(pts.shape[0], size=n_samples, replace=False))
     return ProcessedCavity(surface=surf, direction=v, center=p_c, points=pts, depth=depth, s=s, sample=sample)
