@@ -24,11 +24,58 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _simulate(args: argparse.Namespace) -> int:
+    """Simulates the phantom dataset (or the quick set) and prints a per-model summary."""
+    from .simulate import model_summary, simulate_dataset
+
+    models = None
+    if args.models:
+        models = [m for item in args.models for m in item.split(",") if m]
+    out = simulate_dataset(
+        args.out,
+        seed=args.seed,
+        models=models,
+        quick=args.quick,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        surface=args.surface,
+        workers=args.workers,
+        preview=args.preview,
+    )
+    run = simulate_dataset.last_run
+    print(f"wrote {run['cavities']} cavities to {out} in {run['seconds']:.1f} s (dataset.json, <model>/cavity-<i>/)")
+    for name, e in model_summary(run["results"]).items():
+        print(
+            f"  {name:14s} depth {min(e['depth_mm']):.3f}-{max(e['depth_mm']):.3f} mm   "
+            f"diameter {min(e['diameter_mm']):.2f}-{max(e['diameter_mm']):.2f} mm   "
+            f"tilt {min(e['tilt_deg']):.0f}-{max(e['tilt_deg']):.0f} deg"
+        )
+    if args.preview:
+        print(f"previews: {out / 'preview'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cavityplan", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="predict one cavity with a built-in model")
     d.set_defaults(func=_demo)
+    sm = sub.add_parser(
+        "simulate",
+        help="simulate the phantom dataset: OCT B-scan stacks of laser cavities with an answer key",
+        description="Simulates 3 agarose phantoms x 3 energies x 6 cavities, each imaged as an OCT "
+        "B-scan stack with truth.json, in the format of shared/spec/oct-scan-format.md.",
+    )
+    sm.add_argument("out", help="output folder (new or empty; see --overwrite)")
+    sm.add_argument("--seed", type=int, default=0, help="random seed (default 0); same seed, same files")
+    sm.add_argument("--models", nargs="+", metavar="MODEL", help="model names, e.g. agar-0.5-low agar-2.5-high (default: all 9)")
+    sm.add_argument("--quick", action="store_true", help="small set for tests: 2 models, small volumes")
+    sm.add_argument("--surface", choices=["plane", "curved"], default="plane", help="pre-ablation surface (default plane)")
+    sm.add_argument("--overwrite", action="store_true", help="replace a dataset previously simulated into OUT")
+    sm.add_argument("--preview", action="store_true", help="also write OUT/preview/<model>-bscans.png and -depth.png")
+    sm.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
+    sm.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sm.set_defaults(func=_simulate)
     return p
 
 

@@ -1,0 +1,67 @@
+"""Times the simulator: the quick set and the full 54-cavity dataset (2 worker processes).
+
+Run:  python benches/bench_simulate.py [--skip-full] [--workers N] [--keep DIR]
+
+Prints wall time, per-cavity time, pixels per second and the bytes written, plus the
+per-model depth / diameter ranges of the run. The issue's targets: the quick set in a
+few seconds, the full set in under 2 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from cavityplan.simulate import QUICK_SETTINGS, ScanSettings, model_summary, simulate_dataset
+
+
+def _bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def run(label: str, out: Path, quick: bool, workers: int) -> None:
+    t0 = time.perf_counter()
+    simulate_dataset(out, quick=quick, progress=False, workers=workers)
+    wall = time.perf_counter() - t0
+    run_ = simulate_dataset.last_run
+    n = run_["cavities"]
+    s = QUICK_SETTINGS if quick else ScanSettings()
+    px = n * s.n_bscans * s.rows * s.cols
+    per = [r["seconds"] for r in run_["results"].values()]
+    print(
+        f"{label}: {n} cavities, {s.n_bscans} B-scans of {s.rows}x{s.cols} each, workers={workers}: "
+        f"wall {wall:.2f} s, {wall / n:.3f} s/cavity wall, {sum(per) / n:.3f} s/cavity in a worker, "
+        f"{px / wall / 1e6:.1f} Mpx/s, {_bytes(out) / 1e6:.0f} MB written"
+    )
+    for name, e in model_summary(run_["results"]).items():
+        print(
+            f"    {name:14s} depth {min(e['depth_mm']):.3f}-{max(e['depth_mm']):.3f} mm  "
+            f"diameter {min(e['diameter_mm']):.2f}-{max(e['diameter_mm']):.2f} mm  "
+            f"tilt {min(e['tilt_deg']):.1f}-{max(e['tilt_deg']):.1f} deg"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--skip-full", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--keep", type=Path, default=None, help="write the full set here (kept) instead of a temp folder")
+    args = ap.parse_args()
+    print(f"cores available: {len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()}, "
+          f"load average: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
+    tmp = Path(tempfile.mkdtemp(prefix="bench_simulate_"))
+    try:
+        run("quick set", tmp / "quick", True, args.workers)
+        if not args.skip_full:
+            out = args.keep if args.keep is not None else tmp / "full"
+            run("full set ", out, False, args.workers)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

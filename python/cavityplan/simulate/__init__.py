@@ -1,0 +1,48 @@
+"""Phantom and OCT simulator with an answer key: the package's own source of realistic data.
+
+Simulates the paper's experiment (three agarose phantoms x three shot energies x six
+galvo-steered cavities), images each cavity as an OCT B-scan stack, and writes it in the
+scan format of ``shared/spec/oct-scan-format.md`` with its answer key (``truth.json`` +
+``truth_depth.npy``). See ``physics`` (ablation model), ``render`` (image formation),
+``dataset`` (layout and files) and the README section "Simulator" for every parameter.
+"""
+
+from .dataset import (
+    MODELS,
+    QUICK_MODELS,
+    QUICK_SETTINGS,
+    Model,
+    ScanSettings,
+    SimulatedCavity,
+    incident_vector_for,
+    model_summary,
+    simulate_cavity,
+    simulate_dataset,
+    write_cavity,
+)
+from .physics import BEAM, LASER, TISSUES
+from .render import OctSettings
+from .surfaces import HeightMapSurface, PlaneSurface
+from .truth import Truth, read_truth
+
+__all__ = [
+    "BEAM",
+    "LASER",
+    "MODELS",
+    "QUICK_MODELS",
+    "QUICK_SETTINGS",
+    "TISSUES",
+    "HeightMapSurface",
+    "Model",
+    "OctSettings",
+    "PlaneSurface",
+    "ScanSettings",
+    "SimulatedCavity",
+    "Truth",
+    "incident_vector_for",
+    "model_summary",
+    "read_truth",
+    "simulate_cavity",
+    "simulate_dataset",
+    "write_cavity",
+]
