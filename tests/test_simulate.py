@@ -7,6 +7,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+
 from cavityplan import cli
 from cavityplan.simulate import (
     MODELS,
@@ -443,3 +444,66 @@ def test_cli(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     assert cli.main(["simulate", str(tmp_path / "y"), "--models", "agar-9-low", "--no-progress"]) == 2
     assert "unknown model" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- the package's reader
+
+
+def test_files_pass_the_validator_and_round_trip_through_the_reader(quick):
+    from cavityplan.oct import read_dataset, read_scan, validate_scan
+
+    ds = read_dataset(quick)
+    assert len(ds) == 6 * len(QUICK_MODELS)
+    assert ds.models == list(QUICK_MODELS)
+    for c in ds:
+        validate_scan(c.path)
+        scan = read_scan(c.path)
+        meta = json.loads((c.path / "scan.json").read_text())
+        _, stack = _load_stack(c.path)
+        np.testing.assert_array_equal(scan.images, stack.astype(np.float32))
+        assert scan.meta.full_scale == 65535.0
+        assert scan.meta.center_mm is None
+        np.testing.assert_allclose(scan.meta.incident_vector, meta["laser"]["incident_vector"], atol=1e-12)
+        np.testing.assert_allclose(scan.meta.origin_mm, meta["origin_mm"])
+        assert scan.meta.refractive_index == meta["refractive_index"]
+        assert scan.meta.labels["cavity_index"] == c.index and c.model == meta["labels"]["model"]
+        np.testing.assert_allclose(scan.x()[[0, -1]], [meta["origin_mm"][0], meta["origin_mm"][0] + (stack.shape[2] - 1) * meta["lateral_spacing_mm"]])
+
+
+def test_attenuation_below_the_surface_is_compressed_by_the_index(quick):
+    """Mean log intensity below a flat surface falls by 2 mu_t dz / n per row (plus the known roll-off)."""
+    from cavityplan.oct import read_scan
+    from cavityplan.simulate.physics import TISSUES
+
+    o = QUICK_SETTINGS.oct
+    for d in _scan_dirs(quick)[0][:2]:
+        scan = read_scan(d)
+        t = read_truth(d)
+        meta = scan.meta
+        X, Y = np.meshgrid(scan.x(), scan.y())
+        flat = (t.depth_at(X, Y) == 0) & (np.abs(X - t.center[0]) > 1.3)
+        rs = (meta.origin_mm[2] - t.post_surface_z(X, Y)) / meta.axial_spacing_mm
+        db = scan.images / meta.full_scale * (o.display_hi_db - o.display_lo_db) + o.display_lo_db
+        ks = np.arange(8, 50)
+        prof = []
+        jj, cc = np.nonzero(flat)
+        art = t.simulation["artifacts"]
+        sat = np.zeros(flat.shape, dtype=bool)
+        for j, cs in art["saturated_columns"].items():
+            sat[int(j), cs] = True
+        ref = art["reference_line_row"]
+        for k in ks:
+            r = np.rint(rs[jj, cc]).astype(int) + k
+            ok = (r < db.shape[1]) & ~sat[jj, cc]
+            if ref is not None:
+                ok &= np.abs(r - ref) > 4
+            prof.append(np.mean(db[jj[ok], r[ok], cc[ok]]))
+        prof = np.array(prof)
+        r_mean = np.mean(rs[jj, cc]) + ks
+        z_opt = (r_mean * meta.axial_spacing_mm + o.zero_delay_mm) / o.rolloff_6db_mm
+        prof_corr = prof + 10 * np.log10(np.e) * np.log(4.0) * z_opt**2
+        slope = np.polyfit(ks, prof_corr, 1)[0]
+        mu = TISSUES[meta.labels["tissue"]].attenuation_per_mm
+        expect = -10 * np.log10(np.e) * 2 * mu * meta.axial_spacing_mm / meta.refractive_index
+        assert slope == pytest.approx(expect, rel=0.12), (slope, expect)
+        assert abs(slope - expect * meta.refractive_index) > 0.5 * abs(expect) * (meta.refractive_index - 1)
