@@ -155,3 +155,21 @@ def test_measured_field_matches_the_volume_modules_gridding(layout):
     assert ours.shape == ref.shape
     np.testing.assert_allclose(ours.origin, ref.origin, atol=1e-12)
     np.testing.assert_allclose(ours.values, ref.values, atol=1e-12)
+
+
+def test_figures_render(result, tmp_path):
+    from cavityplan.experiments import figures
+
+    ds, records, res, fits = result
+    p1 = figures.regression_figure(ds, "narrow", fits["narrow"], tmp_path / "reg.png")
+    rec = [r for r in records if r.model == "narrow" and r.index == 2][0]
+    p2 = figures.cavity_figure(fits["narrow"][1], rec, res["models"][0]["test_cavities"][0], tmp_path / "cav.png")
+    pre = np.column_stack([np.linspace(-1.5, 1.5, 200), np.zeros(200), np.zeros(200)])
+    v = [0.0, 0.0, -1.0]
+    recs = [
+        {"x_gt": [0, 0, 0, *v], "x0": [0.3, 0.1, 0, 0.2, 0, -0.98], "x": [0, 0, 0, *v], "theta_gt": (0, 0), "offset": (15, 0), "success": True, "error": 1e-9},
+        {"x_gt": [0, 0, 0, *v], "x0": [0.1, 0.1, 0, 0, 0, -1], "x": [0.01, 0, 0, *v], "theta_gt": (0, 0), "offset": (0, 0), "success": False, "error": 1e-2},
+    ]
+    p3 = figures.planner_figure(fits["narrow"][1], "narrow", recs, pre, tmp_path / "plan.png")
+    for p in (p1, p2, p3):
+        assert p.exists() and p.stat().st_size > 10_000
