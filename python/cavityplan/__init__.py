@@ -8,14 +8,32 @@ z points up, out of the tissue; the incident vector points into it.
 from . import _core
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
+from .volume import (
+    GridDepth,
+    LaserPlane,
+    RadialDepth,
+    VolumeMetrics,
+    depth_of_cut,
+    laser_plane,
+    measured_depth_field,
+    volume_metrics,
+)
 
 __version__ = _core.__version__
 
 __all__ = [
     "LEVER",
     "DepthModel",
+    "GridDepth",
+    "LaserPlane",
     "PredictedCavity",
+    "RadialDepth",
+    "VolumeMetrics",
     "cavity_jacobian",
+    "depth_of_cut",
+    "laser_plane",
+    "measured_depth_field",
     "normal_equations",
     "predict_cavity",
+    "volume_metrics",
 ]

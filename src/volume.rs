@@ -1,1 +1,0 @@
-//! Volumetric metrics on the laser incident plane (spec section 7).

@@ -1,0 +1,400 @@
+//! Volumetric metrics on the laser incident plane (spec section 7).
+//!
+//! Two depth fields D_pred, D_truth (mm) on the laser plane's (u, w) coordinates
+//! ([`LaserPlane`]) are compared over the ROI disk of radius R centred on the beam axis
+//! (u, w) = (0, 0). With D+ = max(D, 0) applied to both fields (negative depths, a rim
+//! above the pre-ablation plane or a network extrapolating below 0, remove no material):
+//!
+//! ```text
+//! V_pred = int D_pred+        V_truth = int D_truth+        V_ovl = int min(D_pred+, D_truth+)
+//! undercut = int (D_truth+ - D_pred+)+ / V_truth           overcut = int (D_pred+ - D_truth+)+ / V_truth
+//! dice (the paper's "3D-cavity-IoU") = 2 V_ovl / (V_pred + V_truth)
+//! jaccard = V_ovl / (V_pred + V_truth - V_ovl)
+//! ```
+//!
+//! Quadrature ([`quad`]): adaptive Gauss-Kronrod G7/K15 with the kinks of the integrands
+//! (where a field crosses 0 or the two fields cross) found by root refinement along each
+//! line and used as breakpoints, so smooth pieces converge fast.
+//!
+//! * Two radial fields centred on the beam axis: the integrals are 2 pi int q(r) r dr over
+//!   [0, R], a 1-D problem whose crossing radii are split exactly ([`Method::Radial`]).
+//! * Anything else: iterated Cartesian integral, outer over w = R sin(phi) (the substitution
+//!   removes the square-root ends of the chords), inner over u on the chord, with
+//!   breakpoints at each field's structural kinks (grid lines, the rims and zero-crossing
+//!   circles and centre of radial fields) and at the crossings found along each line
+//!   ([`Method::Cartesian`]).
+//!
+//! The tolerance is relative to max(V_pred, V_truth) and applies to all five integrals.
+
+pub mod field;
+pub mod plane;
+pub mod quad;
+
+pub use field::{rasterize, DepthField, GridField, Profile, RadialField};
+pub use plane::{depth_of_cut, LaserPlane};
+
+use crate::error::{check_finite, CoreError, Result};
+use quad::{Budget, Q, ZERO};
+use std::f64::consts::PI;
+
+/// Quadrature settings, validated by [`VolumeSettings::validate`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VolumeSettings {
+    /// Requested error of every integral relative to max(V_pred, V_truth); in [1e-14, 0.1].
+    pub tol: f64,
+    /// Work limit in field-pair evaluations; hitting it ends the run with `converged = false`.
+    pub max_nodes: usize,
+}
+
+impl Default for VolumeSettings {
+    fn default() -> Self {
+        VolumeSettings {
+            tol: 1e-10,
+            max_nodes: 20_000_000,
+        }
+    }
+}
+
+impl VolumeSettings {
+    pub fn validate(&self) -> Result<()> {
+        if !(self.tol.is_finite() && (1e-14..=0.1).contains(&self.tol)) {
+            return Err(CoreError::arg(
+                "tol",
+                format!("must lie in [1e-14, 0.1], got {}", self.tol),
+            ));
+        }
+        if self.max_nodes < 1000 {
+            return Err(CoreError::arg(
+                "max_nodes",
+                format!("must be at least 1000, got {}", self.max_nodes),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Which quadrature ran.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// 1-D in r (both fields radial about the beam axis).
+    Radial,
+    /// Iterated 2-D over the disk.
+    Cartesian,
+}
+
+impl Method {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::Radial => "radial",
+            Method::Cartesian => "cartesian",
+        }
+    }
+}
+
+/// The metrics of one comparison, volumes in mm^3, ratios as fractions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VolumeMetrics {
+    pub v_pred: f64,
+    pub v_truth: f64,
+    pub v_overlap: f64,
+    /// int (D_truth+ - D_pred+)+, mm^3.
+    pub v_under: f64,
+    /// int (D_pred+ - D_truth+)+, mm^3.
+    pub v_over: f64,
+    pub undercut: f64,
+    pub overcut: f64,
+    pub dice: f64,
+    pub jaccard: f64,
+    pub roi_radius: f64,
+    /// Summed error estimate of the five integrals (their max), mm^3.
+    pub error_estimate: f64,
+    /// Points where both fields were evaluated.
+    pub nodes: usize,
+    /// Accepted 1-D pieces (of the outer integral for [`Method::Cartesian`]).
+    pub pieces: usize,
+    /// Inner line integrals computed ([`Method::Cartesian`]; 0 for [`Method::Radial`]).
+    pub lines: usize,
+    pub tol: f64,
+    pub converged: bool,
+    pub method: Method,
+}
+
+/// Raw integrals of the five quantities with their error estimates.
+#[derive(Debug, Clone, Copy)]
+pub struct Integrals {
+    pub value: Q,
+    pub err: Q,
+    pub nodes: usize,
+    pub pieces: usize,
+    pub lines: usize,
+    pub converged: bool,
+    pub method: Method,
+}
+
+fn concentric(pred: &DepthField, truth: &DepthField) -> bool {
+    matches!((pred, truth), (DepthField::Radial(p), DepthField::Radial(t))
+        if p.offset == [0.0, 0.0] && t.offset == [0.0, 0.0])
+}
+
+fn check_roi(roi_radius: f64) -> Result<()> {
+    check_finite("roi_radius", &[roi_radius])?;
+    if roi_radius <= 0.0 {
+        return Err(CoreError::arg(
+            "roi_radius",
+            format!("must be > 0 mm, got {roi_radius}"),
+        ));
+    }
+    Ok(())
+}
+
+/// The five integrals over the ROI disk of radius `roi_radius` (see the module docs).
+pub fn integrate(
+    pred: &DepthField,
+    truth: &DepthField,
+    roi_radius: f64,
+    settings: &VolumeSettings,
+) -> Result<Integrals> {
+    check_roi(roi_radius)?;
+    settings.validate()?;
+    let mut budget = Budget {
+        used: 0,
+        max: settings.max_nodes,
+    };
+    if concentric(pred, truth) {
+        Ok(radial(pred, truth, roi_radius, settings.tol, &mut budget))
+    } else {
+        Ok(cartesian(
+            pred,
+            truth,
+            roi_radius,
+            settings.tol,
+            &mut budget,
+        ))
+    }
+}
+
+/// Volumetric metrics of `pred` against `truth` over the ROI disk (spec section 7).
+///
+/// Errors: `roi_radius` not finite or <= 0, bad settings, a `truth` field with no positive
+/// depth inside the ROI (V_truth = 0: undercut and overcut undefined), or a non-finite
+/// result (`Numerical`).
+pub fn volume_metrics(
+    pred: &DepthField,
+    truth: &DepthField,
+    roi_radius: f64,
+    settings: &VolumeSettings,
+) -> Result<VolumeMetrics> {
+    let r = integrate(pred, truth, roi_radius, settings)?;
+    let [vp, vt, vo, vu, vv] = r.value;
+    if vt <= 0.0 {
+        return Err(CoreError::arg(
+            "truth",
+            format!("depth field has no positive depth inside the ROI of radius {roi_radius} mm (V_truth = {vt}): undercut, overcut and the overlap ratios are undefined"),
+        ));
+    }
+    let m = VolumeMetrics {
+        v_pred: vp,
+        v_truth: vt,
+        v_overlap: vo,
+        v_under: vu,
+        v_over: vv,
+        undercut: vu / vt,
+        overcut: vv / vt,
+        dice: 2.0 * vo / (vp + vt),
+        jaccard: vo / (vp + vt - vo),
+        roi_radius,
+        error_estimate: r.err.iter().fold(0.0_f64, |a, b| a.max(*b)),
+        nodes: r.nodes,
+        pieces: r.pieces,
+        lines: r.lines,
+        tol: settings.tol,
+        converged: r.converged,
+        method: r.method,
+    };
+    let all = [
+        m.v_pred,
+        m.v_overlap,
+        m.v_under,
+        m.v_over,
+        m.undercut,
+        m.overcut,
+        m.dice,
+        m.jaccard,
+        m.error_estimate,
+    ];
+    if all.iter().any(|v| !v.is_finite()) {
+        return Err(CoreError::Numerical(format!(
+            "volume metrics are not finite: {m:?}"
+        )));
+    }
+    Ok(m)
+}
+
+fn radial(
+    pred: &DepthField,
+    truth: &DepthField,
+    roi: f64,
+    tol: f64,
+    budget: &mut Budget,
+) -> Integrals {
+    let (DepthField::Radial(p), DepthField::Radial(t)) = (pred, truth) else {
+        unreachable!("radial() is only called on two radial fields")
+    };
+    let mut breaks = vec![0.0, roi];
+    for prof in [&p.profile, &t.profile] {
+        // Closed-form rims are known; a network's crossings are found by the sign scan.
+        if !matches!(prof, Profile::Net(_)) {
+            breaks.extend(prof.kinks(roi));
+        }
+    }
+    sort_dedup(&mut breaks, 1e-14 * roi);
+    let (sp, st) = (p.scale, t.scale);
+    let mut f = |r: f64| (sp * p.profile.value(r), st * t.profile.value(r));
+    let weight = |r: f64| 2.0 * PI * r;
+    let res = quad::line(&mut f, &weight, &breaks, 0.0, tol, 1e-13 * roi, budget);
+    Integrals {
+        value: res.value,
+        err: res.err,
+        nodes: budget.used,
+        pieces: res.pieces,
+        lines: 0,
+        converged: res.converged,
+        method: Method::Radial,
+    }
+}
+
+fn sort_dedup(v: &mut Vec<f64>, gap: f64) {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v.dedup_by(|b, a| (*b - *a).abs() <= gap);
+}
+
+/// An equal-area sample of max(D_pred+, D_truth+) times the ROI area: a volume scale
+/// between about max(V_pred, V_truth) and their sum, used to set the inner tolerance.
+fn pilot_scale(pred: &DepthField, truth: &DepthField, roi: f64, budget: &mut Budget) -> f64 {
+    let (nr, na) = (16, 32);
+    let mut s = 0.0;
+    for i in 0..nr {
+        let r = roi * ((i as f64 + 0.5) / nr as f64).sqrt();
+        for j in 0..na {
+            let a = 2.0 * PI * (j as f64 + 0.5 * (i % 2) as f64) / na as f64;
+            let (u, w) = (r * a.cos(), r * a.sin());
+            s += pred.value(u, w).max(truth.value(u, w)).max(0.0);
+        }
+    }
+    budget.used += nr * na;
+    PI * roi * roi * s / (nr * na) as f64
+}
+
+fn cartesian(
+    pred: &DepthField,
+    truth: &DepthField,
+    roi: f64,
+    tol: f64,
+    budget: &mut Budget,
+) -> Integrals {
+    let pp = pred.prepare(roi);
+    let pt = truth.prepare(roi);
+    // Floor: a pair too small for the pilot to see is integrated to 1e-12 mm mean depth.
+    let scale = pilot_scale(pred, truth, roi, budget).max(1e-12 * PI * roi * roi);
+    // Inner lines: their errors, integrated over w in [-R, R], stay at 5 % of the target.
+    let eps_line = 0.05 * tol * scale / (2.0 * roi);
+    let mut wb = vec![-roi, roi];
+    pp.outer_breaks(-roi, roi, &mut wb);
+    pt.outer_breaks(-roi, roi, &mut wb);
+    let mut phib: Vec<f64> = wb
+        .iter()
+        .map(|w| (w / roi).clamp(-1.0, 1.0).asin())
+        .collect();
+    sort_dedup(&mut phib, 1e-14);
+    let mut ub: Vec<f64> = Vec::new();
+    let mut inner_pieces = 0usize;
+    let mut g = |phi: f64, budget: &mut Budget| -> (Q, Q) {
+        let w = roi * phi.sin();
+        let c = roi * phi.cos();
+        if c <= 0.0 {
+            return (ZERO, ZERO);
+        }
+        ub.clear();
+        ub.push(-c);
+        ub.push(c);
+        pp.inner_breaks(w, -c, c, &mut ub);
+        pt.inner_breaks(w, -c, c, &mut ub);
+        sort_dedup(&mut ub, 1e-14 * roi);
+        let mut f = |u: f64| (pred.value(u, w), truth.value(u, w));
+        let r = quad::line(&mut f, &|_| 1.0, &ub, eps_line, 0.0, 1e-13 * roi, budget);
+        inner_pieces += r.pieces;
+        let mut v = r.value;
+        let mut e = r.err;
+        for i in 0..5 {
+            v[i] *= c;
+            e[i] *= c;
+        }
+        (v, e)
+    };
+    let (res, lines) = quad::outer(&mut g, &phib, tol, 0.0, 1e-13, budget);
+    Integrals {
+        value: res.value,
+        err: res.err,
+        nodes: budget.used,
+        pieces: res.pieces,
+        lines,
+        converged: res.converged,
+        method: Method::Cartesian,
+    }
+}
+
+/// Evaluates a field at plane points (raw, unclamped), mm.
+pub fn evaluate(field: &DepthField, uw: &[[f64; 2]]) -> Vec<f64> {
+    uw.iter().map(|p| field.value(p[0], p[1])).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cone(h: f64, a: f64, o: [f64; 2]) -> DepthField {
+        DepthField::Radial(RadialField::new(Profile::cone(h, a).unwrap(), o, 1.0).unwrap())
+    }
+
+    #[test]
+    fn concentric_cones_closed_form() {
+        // Cone (h, a) inside the ROI: V = pi a^2 h / 3.
+        let (p, t) = (cone(0.5, 0.6, [0.0; 2]), cone(0.3, 0.9, [0.0; 2]));
+        let m = volume_metrics(&p, &t, 1.0, &VolumeSettings::default()).unwrap();
+        let vp = PI * 0.36 * 0.5 / 3.0;
+        let vt = PI * 0.81 * 0.3 / 3.0;
+        assert!((m.v_pred - vp).abs() < 1e-12 * vp, "{m:?}");
+        assert!((m.v_truth - vt).abs() < 1e-12 * vt, "{m:?}");
+        assert!(m.converged && m.method == Method::Radial);
+    }
+
+    #[test]
+    fn offset_cone_volume_in_2d() {
+        let p = cone(0.5, 0.3, [0.4, -0.2]);
+        let t = cone(0.4, 0.3, [-0.4, 0.3]);
+        let s = VolumeSettings {
+            tol: 1e-10,
+            ..Default::default()
+        };
+        let m = volume_metrics(&p, &t, 1.0, &s).unwrap();
+        let vp = PI * 0.09 * 0.5 / 3.0;
+        assert!((m.v_pred - vp).abs() < 1e-9 * vp, "{m:?}");
+        assert_eq!(m.v_overlap, 0.0);
+        assert!(m.converged && m.method == Method::Cartesian, "{m:?}");
+    }
+
+    #[test]
+    fn rejects_bad_roi_and_zero_truth() {
+        let c = cone(0.5, 0.3, [0.0; 2]);
+        let s = VolumeSettings::default();
+        for r in [0.0, -1.0, f64::NAN] {
+            let e = volume_metrics(&c, &c, r, &s);
+            assert!(
+                matches!(e, Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "roi_radius")
+            );
+        }
+        let far = cone(0.5, 0.3, [5.0, 0.0]);
+        let e = volume_metrics(&c, &far, 1.0, &s);
+        assert!(matches!(e, Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "truth"));
+    }
+}

@@ -1,0 +1,548 @@
+//! Adaptive Gauss-Kronrod (G7/K15) quadrature of the five metric integrands.
+//!
+//! Two drivers share the rule:
+//!
+//! * [`line`]: a 1-D integral of the five quantities of a pair of depth
+//!   values `(D_pred, D_truth)` along a segment, with a weight. Pieces are
+//!   split where `D_pred`, `D_truth` or `D_pred - D_truth` changes sign between
+//!   two of the 17 points a piece samples (its endpoints and 15 Kronrod nodes),
+//!   at the root refined to ~1e-12 of the piece length: there the integrands
+//!   have their kinks (clamping at 0, min/max). Pieces without a sign change are
+//!   refined globally (largest error first) until the summed |K15 - G7|
+//!   estimates meet the tolerance.
+//! * [`outer`]: a 1-D integral of a vector-valued function (the line integrals
+//!   of the 2-D path), adaptive the same way, whose pieces also carry the
+//!   inner integrals' own error estimates.
+//!
+//! The error estimate |K15 - G7| per piece is conservative on smooth pieces
+//! (K15's own error is far smaller); it is summed per quantity.
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// The five integrands, in this order: D_pred+, D_truth+, min, (D_truth+ - D_pred+)+,
+/// (D_pred+ - D_truth+)+, where x+ = max(x, 0).
+pub type Q = [f64; 5];
+
+pub const ZERO: Q = [0.0; 5];
+
+// QUADPACK's digits, kept as published.
+#[allow(clippy::excessive_precision)]
+/// Kronrod nodes of the 15-point rule on [-1, 1] (positive half, descending; QUADPACK qk15).
+const XGK: [f64; 8] = [
+    0.991_455_371_120_812_639_206_854_697_526_329,
+    0.949_107_912_342_758_524_526_189_684_047_851,
+    0.864_864_423_359_769_072_789_712_788_640_926,
+    0.741_531_185_599_394_439_863_864_773_280_788,
+    0.586_087_235_467_691_130_294_144_845_693_013,
+    0.405_845_151_377_397_166_906_606_412_076_961,
+    0.207_784_955_007_898_467_600_689_403_773_245,
+    0.0,
+];
+#[allow(clippy::excessive_precision)]
+/// Kronrod weights matching [`XGK`].
+const WGK: [f64; 8] = [
+    0.022_935_322_010_529_224_963_732_008_058_970,
+    0.063_092_092_629_978_553_290_700_663_189_204,
+    0.104_790_010_322_250_183_839_876_322_541_518,
+    0.140_653_259_715_525_918_745_189_590_510_238,
+    0.169_004_726_639_267_902_826_583_426_598_550,
+    0.190_350_578_064_785_409_913_256_402_421_014,
+    0.204_432_940_075_298_892_414_161_999_234_649,
+    0.209_482_141_084_727_828_012_999_174_891_714,
+];
+#[allow(clippy::excessive_precision)]
+/// Gauss 7-point weights of the Kronrod nodes XGK[1], XGK[3], XGK[5], XGK[7].
+const WG: [f64; 4] = [
+    0.129_484_966_168_869_693_270_611_432_679_082,
+    0.279_705_391_489_276_667_901_467_771_423_780,
+    0.381_830_050_505_118_944_950_369_775_488_975,
+    0.417_959_183_673_469_387_755_102_040_816_327,
+];
+
+/// The 15 nodes on [-1, 1] in increasing order, with Kronrod and Gauss weights (0 off-Gauss).
+fn rule() -> [(f64, f64, f64); 15] {
+    let mut r = [(0.0, 0.0, 0.0); 15];
+    for i in 0..8 {
+        let wg = if i % 2 == 1 { WG[i / 2] } else { 0.0 };
+        r[i] = (-XGK[i], WGK[i], wg);
+        r[14 - i] = (XGK[i], WGK[i], wg);
+    }
+    r
+}
+
+/// Rule nodes and weights on [-1, 1], increasing: (node, kronrod weight, gauss weight).
+pub fn nodes() -> [(f64, f64, f64); 15] {
+    rule()
+}
+
+/// The five integrands at one point.
+#[inline]
+pub fn quantities(dp: f64, dt: f64) -> Q {
+    let a = dp.max(0.0);
+    let b = dt.max(0.0);
+    let m = a.min(b);
+    [a, b, m, b - m, a - m]
+}
+
+/// Shared work limit (evaluations of the pair of fields).
+#[derive(Debug, Clone, Copy)]
+pub struct Budget {
+    pub used: usize,
+    pub max: usize,
+}
+
+impl Budget {
+    pub fn exhausted(&self) -> bool {
+        self.used >= self.max
+    }
+}
+
+/// An evaluated piece, ordered by its scalar error for the max-heap.
+#[derive(Debug, Clone, Copy)]
+struct Piece {
+    a: f64,
+    b: f64,
+    k: Q,
+    err: Q,
+    key: f64,
+}
+
+impl PartialEq for Piece {
+    fn eq(&self, o: &Self) -> bool {
+        self.key.total_cmp(&o.key) == Ordering::Equal
+    }
+}
+impl Eq for Piece {}
+impl PartialOrd for Piece {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Piece {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.key.total_cmp(&o.key)
+    }
+}
+
+fn max5(q: &Q) -> f64 {
+    q.iter().fold(0.0_f64, |m, v| m.max(*v))
+}
+
+fn add(acc: &mut Q, q: &Q, s: f64) {
+    for i in 0..5 {
+        acc[i] += s * q[i];
+    }
+}
+
+/// Result of a 1-D adaptive integral of the five quantities.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LineResult {
+    pub value: Q,
+    pub err: Q,
+    /// Accepted pieces.
+    pub pieces: usize,
+    /// Whether the tolerance was met (false: budget exhausted or pieces too short to split).
+    pub converged: bool,
+}
+
+/// Where the three sign-tracked functions change sign between two samples.
+enum Scan {
+    None,
+    Bracket {
+        comp: usize,
+        x0: f64,
+        f0: f64,
+        x1: f64,
+        f1: f64,
+    },
+}
+
+#[inline]
+fn comp(c: usize, dp: f64, dt: f64) -> f64 {
+    match c {
+        0 => dp,
+        1 => dt,
+        _ => dp - dt,
+    }
+}
+
+/// First sign change of D_pred, D_truth or D_pred - D_truth along the ordered samples.
+fn scan(xs: &[f64; 17], vals: &[(f64, f64); 17]) -> Scan {
+    for c in 0..3 {
+        let mut last: Option<(f64, f64)> = None;
+        for i in 0..17 {
+            let v = comp(c, vals[i].0, vals[i].1);
+            if v == 0.0 {
+                continue;
+            }
+            if let Some((xl, vl)) = last {
+                if (vl < 0.0) != (v < 0.0) {
+                    return Scan::Bracket {
+                        comp: c,
+                        x0: xl,
+                        f0: vl,
+                        x1: xs[i],
+                        f1: v,
+                    };
+                }
+            }
+            last = Some((xs[i], v));
+        }
+    }
+    Scan::None
+}
+
+/// Illinois (modified regula falsi) refinement of a bracketed root of component `c`.
+fn refine<F: FnMut(f64) -> (f64, f64)>(
+    f: &mut F,
+    c: usize,
+    lo: (f64, f64),
+    hi: (f64, f64),
+    xtol: f64,
+    budget: &mut Budget,
+) -> f64 {
+    let ((mut x0, mut f0), (mut x1, mut f1)) = (lo, hi);
+    for it in 0..100 {
+        if (x1 - x0).abs() <= xtol {
+            break;
+        }
+        let mut x = x1 - f1 * (x1 - x0) / (f1 - f0);
+        let (lo, hi) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
+        // Fall back to bisection when the secant leaves the bracket or every 8th step.
+        if !(x > lo && x < hi) || it % 8 == 7 {
+            x = 0.5 * (x0 + x1);
+        }
+        let (dp, dt) = f(x);
+        budget.used += 1;
+        let fx = comp(c, dp, dt);
+        if fx == 0.0 {
+            return x;
+        }
+        if (fx < 0.0) != (f1 < 0.0) {
+            x0 = x1;
+            f0 = f1;
+        } else {
+            f0 *= 0.5;
+        }
+        x1 = x;
+        f1 = fx;
+    }
+    if f0.abs() < f1.abs() {
+        x0
+    } else {
+        x1
+    }
+}
+
+enum Eval {
+    Done(Piece),
+    Split(f64),
+}
+
+/// Evaluates the rule on [a, b], or asks for a split at an interior kink.
+fn eval_line_piece<F, W>(f: &mut F, weight: &W, a: f64, b: f64, budget: &mut Budget) -> Eval
+where
+    F: FnMut(f64) -> (f64, f64),
+    W: Fn(f64) -> f64,
+{
+    let hl = 0.5 * (b - a);
+    let mid = 0.5 * (a + b);
+    let r = rule();
+    let mut xs = [0.0; 17];
+    let mut vals = [(0.0, 0.0); 17];
+    xs[0] = a;
+    xs[16] = b;
+    for i in 0..15 {
+        xs[i + 1] = mid + hl * r[i].0;
+    }
+    for i in 0..17 {
+        vals[i] = f(xs[i]);
+    }
+    budget.used += 17;
+    let len = b - a;
+    let margin = 1e-9 * len;
+    if let Scan::Bracket {
+        comp,
+        x0,
+        f0,
+        x1,
+        f1,
+    } = scan(&xs, &vals)
+    {
+        let root = refine(
+            f,
+            comp,
+            (x0, f0),
+            (x1, f1),
+            1e-13 * len.max(f64::MIN_POSITIVE),
+            budget,
+        );
+        if root > a + margin && root < b - margin {
+            return Eval::Split(root);
+        }
+    }
+    let mut k = ZERO;
+    let mut g = ZERO;
+    for i in 0..15 {
+        let q = quantities(vals[i + 1].0, vals[i + 1].1);
+        let wt = weight(xs[i + 1]) * hl;
+        add(&mut k, &q, wt * r[i].1);
+        if r[i].2 != 0.0 {
+            add(&mut g, &q, wt * r[i].2);
+        }
+    }
+    let mut err = ZERO;
+    for i in 0..5 {
+        err[i] = (k[i] - g[i]).abs();
+    }
+    Eval::Done(Piece {
+        a,
+        b,
+        k,
+        err,
+        key: max5(&err),
+    })
+}
+
+/// Adaptive integral of the five quantities of `f(x) = (D_pred, D_truth)` times `weight(x)`
+/// over the pieces between consecutive `breaks` (sorted). Stops when every quantity's summed
+/// error is at most `max(eps_abs, tol_rel * max(V_pred, V_truth))`, or the budget runs out.
+pub fn line<F, W>(
+    f: &mut F,
+    weight: &W,
+    breaks: &[f64],
+    eps_abs: f64,
+    tol_rel: f64,
+    min_len: f64,
+    budget: &mut Budget,
+) -> LineResult
+where
+    F: FnMut(f64) -> (f64, f64),
+    W: Fn(f64) -> f64,
+{
+    let mut heap: BinaryHeap<Piece> = BinaryHeap::new();
+    let mut done: Vec<Piece> = Vec::new(); // too short to split further
+    let mut pending: Vec<(f64, f64)> = Vec::new();
+    for ab in breaks.windows(2) {
+        if ab[1] > ab[0] {
+            pending.push((ab[0], ab[1]));
+        }
+    }
+    let mut total = ZERO;
+    let mut total_err = ZERO;
+    let process = |pending: &mut Vec<(f64, f64)>,
+                   heap: &mut BinaryHeap<Piece>,
+                   done: &mut Vec<Piece>,
+                   total: &mut Q,
+                   total_err: &mut Q,
+                   budget: &mut Budget,
+                   f: &mut F| {
+        while let Some((a, b)) = pending.pop() {
+            match eval_line_piece(f, weight, a, b, budget) {
+                Eval::Split(x) => {
+                    pending.push((a, x));
+                    pending.push((x, b));
+                }
+                Eval::Done(p) => {
+                    add(total, &p.k, 1.0);
+                    add(total_err, &p.err, 1.0);
+                    if p.b - p.a <= min_len {
+                        done.push(p);
+                    } else {
+                        heap.push(p);
+                    }
+                }
+            }
+        }
+    };
+    process(
+        &mut pending,
+        &mut heap,
+        &mut done,
+        &mut total,
+        &mut total_err,
+        budget,
+        f,
+    );
+    let converged = loop {
+        let target = eps_abs.max(tol_rel * total[0].max(total[1]));
+        if max5(&total_err) <= target {
+            break true;
+        }
+        if budget.exhausted() {
+            break false;
+        }
+        let Some(p) = heap.pop() else {
+            break false;
+        };
+        add(&mut total, &p.k, -1.0);
+        add(&mut total_err, &p.err, -1.0);
+        let m = 0.5 * (p.a + p.b);
+        pending.push((p.a, m));
+        pending.push((m, p.b));
+        process(
+            &mut pending,
+            &mut heap,
+            &mut done,
+            &mut total,
+            &mut total_err,
+            budget,
+            f,
+        );
+    };
+    // Re-sum from the pieces: the running sums drift by rounding after many add/subtract steps.
+    let mut value = ZERO;
+    let mut err = ZERO;
+    let pieces = heap.len() + done.len();
+    for p in heap.iter().chain(done.iter()) {
+        add(&mut value, &p.k, 1.0);
+        add(&mut err, &p.err, 1.0);
+    }
+    LineResult {
+        value,
+        err,
+        pieces,
+        converged,
+    }
+}
+
+/// Adaptive integral of a vector function `g(x) -> (value, inner error)` over the pieces
+/// between consecutive `breaks`. A piece's error is |K15 - G7| plus the Kronrod-weighted
+/// inner errors. Stops as [`line`] does; `g` charges its own work to the budget.
+pub fn outer<G>(
+    g: &mut G,
+    breaks: &[f64],
+    tol_rel: f64,
+    eps_abs: f64,
+    min_len: f64,
+    budget: &mut Budget,
+) -> (LineResult, usize)
+where
+    G: FnMut(f64, &mut Budget) -> (Q, Q),
+{
+    let r = rule();
+    let mut calls = 0usize;
+    let mut eval = |a: f64, b: f64, budget: &mut Budget, calls: &mut usize| -> Piece {
+        let hl = 0.5 * (b - a);
+        let mid = 0.5 * (a + b);
+        let mut k = ZERO;
+        let mut gs = ZERO;
+        let mut inner = ZERO;
+        for i in 0..15 {
+            let (v, e) = g(mid + hl * r[i].0, budget);
+            *calls += 1;
+            add(&mut k, &v, hl * r[i].1);
+            add(&mut inner, &e, hl * r[i].1);
+            if r[i].2 != 0.0 {
+                add(&mut gs, &v, hl * r[i].2);
+            }
+        }
+        let mut err = ZERO;
+        for i in 0..5 {
+            err[i] = (k[i] - gs[i]).abs() + inner[i];
+        }
+        Piece {
+            a,
+            b,
+            k,
+            err,
+            key: max5(&err),
+        }
+    };
+    let mut heap: BinaryHeap<Piece> = BinaryHeap::new();
+    let mut done: Vec<Piece> = Vec::new();
+    let mut total = ZERO;
+    let mut total_err = ZERO;
+    for ab in breaks.windows(2) {
+        if ab[1] > ab[0] {
+            let p = eval(ab[0], ab[1], budget, &mut calls);
+            add(&mut total, &p.k, 1.0);
+            add(&mut total_err, &p.err, 1.0);
+            heap.push(p);
+        }
+    }
+    let converged = loop {
+        let target = eps_abs.max(tol_rel * total[0].max(total[1]));
+        if max5(&total_err) <= target {
+            break true;
+        }
+        if budget.exhausted() {
+            break false;
+        }
+        let Some(p) = heap.pop() else {
+            break false;
+        };
+        if p.b - p.a <= min_len {
+            done.push(p);
+            continue;
+        }
+        add(&mut total, &p.k, -1.0);
+        add(&mut total_err, &p.err, -1.0);
+        let m = 0.5 * (p.a + p.b);
+        for (a, b) in [(p.a, m), (m, p.b)] {
+            let q = eval(a, b, budget, &mut calls);
+            add(&mut total, &q.k, 1.0);
+            add(&mut total_err, &q.err, 1.0);
+            heap.push(q);
+        }
+    };
+    let mut value = ZERO;
+    let mut err = ZERO;
+    let pieces = heap.len() + done.len();
+    for p in heap.iter().chain(done.iter()) {
+        add(&mut value, &p.k, 1.0);
+        add(&mut err, &p.err, 1.0);
+    }
+    (
+        LineResult {
+            value,
+            err,
+            pieces,
+            converged,
+        },
+        calls,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rule_is_exact_on_polynomials() {
+        let r = rule();
+        for deg in 0..=22 {
+            let exact = if deg % 2 == 0 {
+                2.0 / (deg as f64 + 1.0)
+            } else {
+                0.0
+            };
+            let k: f64 = r.iter().map(|(x, wk, _)| wk * x.powi(deg)).sum();
+            assert!(
+                (k - exact).abs() < 1e-14,
+                "K15 degree {deg}: {k} vs {exact}"
+            );
+            if deg <= 13 {
+                let g: f64 = r.iter().map(|(x, _, wg)| wg * x.powi(deg)).sum();
+                assert!((g - exact).abs() < 1e-14, "G7 degree {deg}: {g} vs {exact}");
+            }
+        }
+    }
+
+    #[test]
+    fn line_splits_at_the_crossing() {
+        // D_pred = x, D_truth = 1 - x on [0, 1]: crossing at 1/2, overlap = 1/4.
+        let mut f = |x: f64| (x, 1.0 - x);
+        let mut b = Budget {
+            used: 0,
+            max: 100_000,
+        };
+        let r = line(&mut f, &|_| 1.0, &[0.0, 1.0], 0.0, 1e-13, 1e-14, &mut b);
+        assert!(r.converged);
+        assert!((r.value[0] - 0.5).abs() < 1e-14);
+        assert!((r.value[2] - 0.25).abs() < 1e-14);
+        assert!((r.value[3] - 0.25).abs() < 1e-14);
+        assert!((r.value[4] - 0.25).abs() < 1e-14);
+    }
+}
