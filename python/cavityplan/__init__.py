@@ -6,6 +6,8 @@ z points up, out of the tissue; the incident vector points into it.
 """
 
 from . import _core
+from .dataset import CavityDataset, ProcessedCavity, process_cavity
+from .fitting import LMSettings, fit_depth_model
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
 from .volume import (
@@ -22,18 +24,23 @@ from .volume import (
 __version__ = _core.__version__
 
 __all__ = [
-    "LEVER",
+    "CavityDataset",
     "DepthModel",
-    "GridDepth",
-    "LaserPlane",
-    "PredictedCavity",
-    "RadialDepth",
-    "VolumeMetrics",
     "cavity_jacobian",
     "depth_of_cut",
+    "fit_depth_model",
+    "GridDepth",
     "laser_plane",
+    "LaserPlane",
+    "LEVER",
+    "LMSettings",
     "measured_depth_field",
     "normal_equations",
     "predict_cavity",
+    "PredictedCavity",
+    "process_cavity",
+    "ProcessedCavity",
+    "RadialDepth",
     "volume_metrics",
+    "VolumeMetrics",
 ]
