@@ -2,6 +2,10 @@
 
 import numpy as np
 import pytest
+from conftest import random_model
+from numpy.polynomial import Polynomial as P
+from reference import depth_ref
+
 from cavityplan import (
     DepthModel,
     GridDepth,
@@ -12,9 +16,6 @@ from cavityplan import (
     predict_cavity,
     volume_metrics,
 )
-from conftest import random_model
-from numpy.polynomial import Polynomial as P
-from reference import depth_ref
 
 # ---------------------------------------------------------------- closed forms
 
