@@ -10,19 +10,37 @@ from .dataset import CavityDataset, ProcessedCavity, process_cavity
 from .fitting import LMSettings, fit_depth_model
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
+from .volume import (
+    GridDepth,
+    LaserPlane,
+    RadialDepth,
+    VolumeMetrics,
+    depth_of_cut,
+    laser_plane,
+    measured_depth_field,
+    volume_metrics,
+)
 
 __version__ = _core.__version__
 
 __all__ = [
     "CavityDataset",
     "DepthModel",
+    "cavity_jacobian",
+    "depth_of_cut",
+    "fit_depth_model",
+    "GridDepth",
+    "laser_plane",
+    "LaserPlane",
     "LEVER",
     "LMSettings",
-    "PredictedCavity",
-    "ProcessedCavity",
-    "cavity_jacobian",
-    "fit_depth_model",
+    "measured_depth_field",
     "normal_equations",
     "predict_cavity",
+    "PredictedCavity",
     "process_cavity",
+    "ProcessedCavity",
+    "RadialDepth",
+    "volume_metrics",
+    "VolumeMetrics",
 ]
