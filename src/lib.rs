@@ -11,6 +11,8 @@
 //! * [`volume`]: volumetric metrics on the laser incident plane.
 //! * [`planner`]: projected Gauss-Newton planning of X under linear constraints,
 //!   min_X sum_k |q_k(X) - q*_k|^2.
+//! * [`surface`]: minimum-cost surface paths through OCT cost images (dynamic
+//!   programming), the kernel of the robust surface detector.
 //!
 //! Units are millimetres; z points up, the beam vector points into the tissue.
 //! The crate builds and tests without Python; the `python` feature adds the
@@ -23,6 +25,7 @@ pub mod depth;
 pub mod error;
 pub mod kinematics;
 pub mod planner;
+pub mod surface;
 pub mod volume;
 
 #[cfg(feature = "python")]

@@ -20,3 +20,11 @@ def jacobian(pre_points: _F, center: _F, direction: _F, net: DepthNet, parallel:
 def normal_equations(
     pre_points: _F, targets: _F, center: _F, direction: _F, net: DepthNet, parallel: bool = True
 ) -> tuple[_F, _F, float]: ...
+def surface_paths(
+    cost: npt.NDArray[np.float32],
+    jump_costs: npt.NDArray[np.float32],
+    prior: npt.NDArray[np.float32] | None = None,
+    prior_weight: float = 0.0,
+    prior_rows: float = 1.0,
+    parallel: bool = True,
+) -> npt.NDArray[np.int64]: ...

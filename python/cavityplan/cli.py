@@ -24,11 +24,54 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reconstruct(args: argparse.Namespace) -> int:
+    """Reconstructs one OCT scan: surface cloud, height map, cavity mask, preview."""
+    import json
+
+    from .oct import read_scan, reconstruct
+
+    roi = None
+    if args.roi_circle is not None:
+        roi = {"circle": list(args.roi_circle)}
+    elif args.roi_polygon is not None:
+        try:
+            verts = [[float(v) for v in pair.split(",")] for pair in args.roi_polygon.split(";") if pair.strip()]
+        except ValueError:
+            raise ValueError(f"--roi-polygon: expected 'x,y;x,y;...' in mm, got {args.roi_polygon!r}") from None
+        roi = {"polygon": verts}
+    scan = read_scan(args.scan, progress=not args.no_progress)
+    rec = reconstruct(
+        scan,
+        args.method,
+        pre_surface=args.pre_surface,
+        roi=roi,
+        threshold_mm=args.threshold_mm,
+        progress=not args.no_progress,
+    )
+    paths = rec.save(args.output, images=scan.images, overwrite=args.overwrite)
+    s = rec.summary()
+    print(json.dumps({k: s[k] for k in ("scan", "method", "grid", "detected_fraction", "points", "cavity_cells", "cavity_max_depth_mm", "cavity_volume_mm3")}, indent=1))
+    for name, path in paths.items():
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cavityplan", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="predict one cavity with a built-in model")
     d.set_defaults(func=_demo)
+    r = sub.add_parser("reconstruct", help="OCT scan -> surface point cloud, height map, segmented cavity")
+    r.add_argument("scan", help="scan folder (or its scan.json), see shared/spec/oct-scan-format.md")
+    r.add_argument("-o", "--output", required=True, help="output folder (created; existing outputs are kept unless --overwrite)")
+    r.add_argument("--method", choices=["robust", "argmax"], default="robust", help="surface detector (default robust; argmax = the paper)")
+    r.add_argument("--pre-surface", choices=["plane", "quadratic"], default="plane", help="pre-ablation surface model")
+    r.add_argument("--roi-circle", type=float, nargs=3, metavar=("CX", "CY", "R"), help="manual cavity ROI: circle in world mm")
+    r.add_argument("--roi-polygon", metavar="X,Y;X,Y;...", help="manual cavity ROI: polygon vertices in world mm")
+    r.add_argument("--threshold-mm", type=float, default=None, help="cavity depth threshold (default automatic)")
+    r.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.set_defaults(func=_reconstruct)
     return p
 
 

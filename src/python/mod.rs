@@ -5,6 +5,7 @@ mod convert;
 mod depth;
 mod kinematics;
 mod planner;
+mod surface;
 mod volume;
 
 use pyo3::prelude::*;
@@ -17,5 +18,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     kinematics::register(m)?;
     volume::register(m)?;
     planner::register(m)?;
+    surface::register(m)?;
     Ok(())
 }

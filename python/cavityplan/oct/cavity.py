@@ -1,0 +1,283 @@
+"""Cavity segmentation: robust pre-ablation surface fit and the cavity as the region below it.
+
+The pre-ablation surface is fitted to the measured surface *around* the cavity, robustly: an
+asymmetric trimmed least-squares fit that starts from the upper half of the points and drops
+points that lie well below the current fit (the cavity) or far from it (outliers) until the set
+settles. Kinds: ``"plane"`` (z = a x + b y + c) or ``"quadratic"`` (a low-order surface for curved
+samples). The cavity is the connected region deeper than a threshold below the fit (measured
+along the surface normal), holes filled; or, as in the paper, a manual ROI (circle or polygon,
+world mm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["PlaneSurface", "QuadraticSurface", "fit_pre_surface", "roi_mask", "segment_cavity"]
+
+
+def _design(kind: str, x: np.ndarray, y: np.ndarray, x0: float, y0: float) -> np.ndarray:
+    u, v = x - x0, y - y0
+    one = np.ones_like(u)
+    if kind == "plane":
+        return np.column_stack([one, u, v])
+    return np.column_stack([one, u, v, u * u, u * v, v * v])
+
+
+@dataclass(frozen=True)
+class PlaneSurface:
+    """z = c0 + c1 (x - x0) + c2 (y - y0); ``normal`` is the unit normal with positive z.
+
+    ``point`` is the fitted surface point above (x0, y0) (the centroid of the fitting points),
+    ``sigma`` the robust residual scale (mm) and ``n_inliers`` the points of the final fit.
+    """
+
+    coef: np.ndarray
+    x0: float
+    y0: float
+    sigma: float
+    n_inliers: int
+    kind: str = "plane"
+
+    @property
+    def point(self) -> np.ndarray:
+        return np.array([self.x0, self.y0, self.coef[0]])
+
+    @property
+    def normal(self) -> np.ndarray:
+        n = np.array([-self.coef[1], -self.coef[2], 1.0])
+        return n / np.linalg.norm(n)
+
+    def z(self, x, y) -> np.ndarray:
+        """Height of the surface above (x, y), broadcasting, mm."""
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        return self.coef[0] + self.coef[1] * (x - self.x0) + self.coef[2] * (y - self.y0)
+
+    def normal_at(self, x, y) -> np.ndarray:
+        """Unit upward normal at (x, y): (..., 3)."""
+        shape = np.broadcast(np.asarray(x), np.asarray(y)).shape
+        return np.broadcast_to(self.normal, shape + (3,)).copy()
+
+    def depth_below(self, points) -> np.ndarray:
+        """Distance of points (N, 3) below the surface along its normal (positive = below), mm."""
+        p = np.asarray(points, dtype=np.float64)
+        return -(p - self.point) @ self.normal
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "coef": self.coef.tolist(), "x0": self.x0, "y0": self.y0, "sigma": self.sigma, "n_inliers": self.n_inliers, "point": self.point.tolist(), "normal": self.normal.tolist()}
+
+
+@dataclass(frozen=True)
+class QuadraticSurface(PlaneSurface):
+    """z = c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 with u = x - x0, v = y - y0.
+
+    ``point`` and ``normal`` are those at (x0, y0); :meth:`normal_at` gives the local normal.
+    """
+
+    kind: str = "quadratic"
+
+    def z(self, x, y) -> np.ndarray:
+        u = np.asarray(x, dtype=np.float64) - self.x0
+        v = np.asarray(y, dtype=np.float64) - self.y0
+        c = self.coef
+        return c[0] + c[1] * u + c[2] * v + c[3] * u * u + c[4] * u * v + c[5] * v * v
+
+    def normal_at(self, x, y) -> np.ndarray:
+        u = np.asarray(x, dtype=np.float64) - self.x0
+        v = np.asarray(y, dtype=np.float64) - self.y0
+        c = self.coef
+        dzdx = c[1] + 2 * c[3] * u + c[4] * v
+        dzdy = c[2] + c[4] * u + 2 * c[5] * v
+        n = np.stack(np.broadcast_arrays(-dzdx, -dzdy, np.ones_like(dzdx)), axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    def depth_below(self, points) -> np.ndarray:
+        """Approximate normal distance below the surface: vertical gap times the local normal's z."""
+        p = np.asarray(points, dtype=np.float64)
+        gap = self.z(p[:, 0], p[:, 1]) - p[:, 2]
+        return gap * self.normal_at(p[:, 0], p[:, 1])[:, 2]
+
+
+def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = None, k: float = 3.0, max_iter: int = 30) -> PlaneSurface:
+    """Robust fit of the pre-ablation surface to surface points that may include a cavity.
+
+    Parameters
+    ----------
+    points : array_like, shape (N, 3)
+        World points (mm); N >= 3 (plane) or 6 (quadratic).
+    kind : {"plane", "quadratic"}
+    below_mm : float, optional
+        Points deeper than this below the current fit are excluded as cavity; default
+        ``k`` robust sigmas.
+    k : float
+        Inlier band in robust sigmas (MAD of the inliers' residuals).
+    max_iter : int
+
+    Returns
+    -------
+    PlaneSurface or QuadraticSurface
+
+    Raises
+    ------
+    ValueError
+        Bad shape, non-finite points, too few points or an unknown kind.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points: expected (N, 3), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("points: contains non-finite values")
+    if kind not in ("plane", "quadratic"):
+        raise ValueError(f"kind: expected 'plane' or 'quadratic', got {kind!r}")
+    need = 3 if kind == "plane" else 6
+    if p.shape[0] < need:
+        raise ValueError(f"points: a {kind} fit needs at least {need} points, got {p.shape[0]}")
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    x0, y0 = float(x.mean()), float(y.mean())
+    a = _design(kind, x, y, x0, y0)
+    # Start from the upper half (a cavity lies below the surface), then iterate.
+    inl = z >= np.median(z)
+    if inl.sum() < need:
+        inl = np.ones_like(z, dtype=bool)
+    coef = np.linalg.lstsq(a[inl], z[inl], rcond=None)[0]
+    sigma = 0.0
+    for _ in range(max_iter):
+        r = z - a @ coef
+        ri = r[inl]
+        sigma = max(1.4826 * float(np.median(np.abs(ri - np.median(ri)))), 1e-9)
+        lo = -(below_mm if below_mm is not None else k * sigma)
+        new = (r >= min(lo, -k * sigma)) & (r <= k * sigma)
+        if new.sum() < need:
+            break
+        coef = np.linalg.lstsq(a[new], z[new], rcond=None)[0]
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    inl_x, inl_y = x[inl], y[inl]
+    # Re-centre on the inliers so that .point is a measured surface point, not the cavity's.
+    cx, cy = float(inl_x.mean()), float(inl_y.mean())
+    coef = np.linalg.lstsq(_design(kind, inl_x, inl_y, cx, cy), z[inl], rcond=None)[0]
+    cls = PlaneSurface if kind == "plane" else QuadraticSurface
+    return cls(coef=coef, x0=cx, y0=cy, sigma=sigma, n_inliers=int(inl.sum()))
+
+
+def roi_mask(x, y, roi) -> np.ndarray:
+    """Grid cells (n_bscans, cols) inside a manual ROI.
+
+    ``roi`` is ``{"circle": [cx, cy, radius]}`` or ``{"polygon": [[x, y], ...]}`` in world mm
+    (or a (cx, cy, r) triple for a circle, or an (M, 2) vertex list for a polygon).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    xx, yy = np.meshgrid(x, y)
+    if isinstance(roi, dict):
+        if "circle" in roi:
+            roi = ("circle", roi["circle"])
+        elif "polygon" in roi:
+            roi = ("polygon", roi["polygon"])
+        else:
+            raise ValueError(f"roi: expected a 'circle' or 'polygon' key, got {sorted(roi)}")
+    else:
+        a = np.asarray(roi, dtype=np.float64)
+        roi = ("circle", a) if a.shape == (3,) else ("polygon", a)
+    kind, v = roi
+    a = np.asarray(v, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError("roi: contains non-finite values")
+    if kind == "circle":
+        if a.shape != (3,) or a[2] <= 0:
+            raise ValueError(f"roi: a circle is (cx, cy, radius > 0) mm, got {a.tolist()}")
+        return (xx - a[0]) ** 2 + (yy - a[1]) ** 2 <= a[2] ** 2
+    if a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 3:
+        raise ValueError(f"roi: a polygon is (M >= 3, 2) vertices in mm, got shape {a.shape}")
+    from matplotlib.path import Path as MplPath
+
+    inside = MplPath(a).contains_points(np.column_stack([xx.ravel(), yy.ravel()]), radius=1e-12)
+    return inside.reshape(xx.shape)
+
+
+def segment_cavity(
+    x,
+    y,
+    height_map,
+    *,
+    kind: str = "plane",
+    threshold_mm: float | None = None,
+    min_threshold_mm: float = 0.0,
+    center_mm=None,
+    roi=None,
+    guard_cells: int = 2,
+) -> tuple[PlaneSurface, np.ndarray, np.ndarray]:
+    """Pre-ablation surface and cavity mask from a cleaned height map.
+
+    Parameters
+    ----------
+    x : (cols,), y : (n_bscans,), height_map : (n_bscans, cols)
+        World grid and surface z (mm), NaN where missing.
+    kind : {"plane", "quadratic"}
+    threshold_mm : float, optional
+        Depth below the pre-surface (along its normal) from which a cell is cavity; default
+        ``max(6 sigma, min_threshold_mm)`` with sigma the robust residual scale of the fit.
+    min_threshold_mm : float
+        Floor of the automatic threshold (e.g. two axial pixels, so that a noise-free scan does
+        not turn every dimple into cavity).
+    center_mm : (2,) or (3,), optional
+        Known ablation centre: the cavity is the component containing it (else the largest).
+    roi : optional
+        A manual ROI (see :func:`roi_mask`) instead of the automatic segmentation.
+    guard_cells : int
+        The surround used for the final fit excludes the cavity dilated by this many cells.
+
+    Returns
+    -------
+    pre_surface, cavity_mask (n_bscans, cols) bool, surround_mask (n_bscans, cols) bool
+    """
+    z = np.asarray(height_map, dtype=np.float64)
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if z.shape != (y.size, x.size):
+        raise ValueError(f"height_map: expected ({y.size}, {x.size}), got {z.shape}")
+    valid = np.isfinite(z)
+    xx, yy = np.meshgrid(x, y)
+    need = 3 if kind == "plane" else 6
+    if valid.sum() < need:
+        raise ValueError(f"height_map: only {int(valid.sum())} finite cells; cannot fit a {kind} pre-surface")
+    if roi is not None:
+        inside = roi_mask(x, y, roi)
+        cav = inside & valid
+        excl = ndimage.binary_dilation(inside, iterations=guard_cells) if guard_cells > 0 and inside.any() else inside
+        surround = valid & ~excl
+        if surround.sum() < need:
+            raise ValueError(f"roi: only {int(surround.sum())} measured cells outside it; cannot fit the pre-surface")
+        pts = np.column_stack([xx[surround], yy[surround], z[surround]])
+        surf = fit_pre_surface(pts, kind)
+        return surf, cav, surround
+    pts = np.column_stack([xx[valid], yy[valid], z[valid]])
+    surf = fit_pre_surface(pts, kind)
+    thr = threshold_mm if threshold_mm is not None else max(6.0 * surf.sigma, min_threshold_mm)
+    depth = np.full(z.shape, np.nan)
+    depth[valid] = surf.depth_below(pts)
+    deep = valid & (depth > thr)
+    lab, n = ndimage.label(deep)
+    cav = np.zeros_like(deep)
+    if n > 0:
+        pick = 0
+        if center_mm is not None:
+            c = np.asarray(center_mm, dtype=np.float64)
+            j = int(np.argmin(np.abs(y - c[1])))
+            i = int(np.argmin(np.abs(x - c[0])))
+            pick = int(lab[j, i])
+        if pick == 0:
+            sizes = ndimage.sum_labels(deep, lab, index=np.arange(1, n + 1))
+            pick = int(np.argmax(sizes)) + 1
+        cav = ndimage.binary_fill_holes(lab == pick)
+    excl = ndimage.binary_dilation(cav, iterations=guard_cells) if guard_cells > 0 and cav.any() else cav
+    surround = valid & ~excl
+    if surround.sum() >= need:
+        p2 = np.column_stack([xx[surround], yy[surround], z[surround]])
+        surf = fit_pre_surface(p2, kind)
+    return surf, cav & valid, surround

@@ -1,0 +1,389 @@
+"""Tissue-surface detection in OCT B-scans: one sub-pixel row per column, NaN where not credible.
+
+Two methods:
+
+``"argmax"``
+    The paper's: bilateral filter (sigma_color 300, sigma_space 150), then the brightest pixel of
+    each column. In retina the brightest band is the RPE, far below the top boundary.
+
+``"robust"`` (default)
+    The first strong air-to-tissue (dark-to-bright) transition, found jointly for all columns by
+    dynamic programming on a cost image, as in graph-search OCT layer segmentation (Chiu et al.
+    2010): the cost rewards a strong positive axial gradient and penalises candidates that have
+    tissue-bright pixels above them (so the path takes the *first* boundary, not the strongest),
+    and jumps between neighbouring columns are penalised. Rows are refined to sub-pixel by a
+    parabola through the gradient peak; columns whose gradient at the path is not clearly above
+    the noise are returned as NaN. Device padding (whole rows of zeros at the top) is filled with
+    the air level first so its edge is not taken for tissue. On a stack, a second pass adds a
+    pull towards the median of the neighbouring B-scans' surfaces (continuity across B-scans).
+
+Rows follow the image: row 0 is the top (air side); a row value r means the steepest point of the
+air-to-tissue step lies at r (pixel centres at integers).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from .denoise import (
+    PAPER_DIAMETER,
+    PAPER_SIGMA_COLOR,
+    PAPER_SIGMA_SPACE,
+    bilateral,
+    fill_padding,
+    gaussian,
+)
+
+__all__ = ["METHODS", "RobustOptions", "detect_surface", "detect_surfaces"]
+
+METHODS = ("robust", "argmax")
+
+
+@dataclass(frozen=True)
+class RobustOptions:
+    """Settings of the robust detector (pixels unless stated).
+
+    Attributes
+    ----------
+    sigma_rows, sigma_cols : float
+        Gaussian pre-smoothing (skipped when the input is already denoised).
+    min_snr : float
+        A column's surface is credible when the axial gradient at it exceeds ``min_snr`` times the
+        image's robust gradient noise (MAD); otherwise NaN.
+    above_weight : float
+        Cost added to a candidate row for tissue-bright pixels above it (saturating at
+        ``above_pixels`` such pixels); makes the path take the first boundary.
+    above_pixels : float
+    above_margin : int
+        Rows just above a candidate not counted as "above" (the blurred edge itself).
+    jump_costs : tuple of (max_jump, cost)
+        Piecewise-constant cost of moving by up to ``max_jump`` rows between neighbouring columns
+        (the largest ``max_jump`` is a hard limit).
+    step_weight, step_window : float, int
+        Share of the cost given to the coarse step contrast (mean of ``step_window`` rows below
+        minus mean of as many above) instead of the fine gradient; favours boundaries with
+        sustained tissue under them over thin faint lines above the tissue.
+    prior_weight, prior_rows : float
+        Stacks only: second-pass cost for leaving the median of the neighbouring B-scans'
+        surfaces, saturating at ``prior_rows`` rows away.
+    prior_bscans : int
+        Half-width (in B-scans) of that median.
+    """
+
+    sigma_rows: float = 1.5
+    sigma_cols: float = 2.0
+    min_snr: float = 4.0
+    above_weight: float = 1.0
+    above_pixels: float = 8.0
+    above_margin: int = 3
+    jump_costs: tuple = ((1, 0.01), (3, 0.05), (10, 0.25))
+    step_weight: float = 0.5
+    step_window: int = 8
+    prior_weight: float = 0.3
+    prior_rows: float = 10.0
+    prior_bscans: int = 2
+
+    def __post_init__(self):
+        for f in ("sigma_rows", "sigma_cols", "above_pixels", "prior_rows"):
+            if not getattr(self, f) > 0:
+                raise ValueError(f"{f}: must be > 0, got {getattr(self, f)}")
+        for f in ("min_snr", "above_weight", "prior_weight"):
+            if not getattr(self, f) >= 0:
+                raise ValueError(f"{f}: must be >= 0, got {getattr(self, f)}")
+        if not 0 <= self.step_weight <= 1 or self.step_window < 1:
+            raise ValueError(f"step_weight, step_window: need 0 <= weight <= 1 and window >= 1, got {self.step_weight}, {self.step_window}")
+        if self.above_margin < 0 or self.prior_bscans < 0:
+            raise ValueError("above_margin, prior_bscans: must be >= 0")
+        jc = tuple((int(j), float(c)) for j, c in self.jump_costs)
+        if not jc or any(j < 1 or c < 0 for j, c in jc) or list(j for j, _ in jc) != sorted(j for j, _ in jc):
+            raise ValueError(f"jump_costs: expected increasing (max_jump >= 1, cost >= 0) pairs, got {self.jump_costs}")
+        object.__setattr__(self, "jump_costs", jc)
+
+
+def _options(options: dict) -> RobustOptions:
+    names = {f.name for f in fields(RobustOptions)}
+    bad = sorted(set(options) - names)
+    if bad:
+        raise TypeError(f"detect_surface: unknown option {bad[0]!r} for method 'robust' (known: {', '.join(sorted(names))})")
+    return RobustOptions(**options)
+
+
+def _as_stack(images, name="images") -> np.ndarray:
+    a = np.asarray(images)
+    if a.ndim != 3:
+        raise ValueError(f"{name}: expected (n_bscans, rows, cols), got shape {a.shape}")
+    if a.shape[1] < 3 or a.shape[2] < 1 or a.shape[0] < 1:
+        raise ValueError(f"{name}: expected at least 3 rows and 1 column per B-scan, got shape {a.shape}")
+    a = a.astype(np.float32, copy=False)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains non-finite pixels")
+    return a
+
+
+def _jump_table(jump_costs) -> np.ndarray:
+    """Tiered (max_jump, cost) pairs as a per-move cost table [0, c(1), ..., c(J)]."""
+    jmax = jump_costs[-1][0]
+    table = np.zeros(jmax + 1, dtype=np.float32)
+    for d in range(1, jmax + 1):
+        table[d] = next(c for j, c in jump_costs if d <= j)
+    return table
+
+
+@dataclass
+class _Prepared:
+    grad: np.ndarray  # (B, R, C) axial gradient of the smoothed image
+    base: np.ndarray  # (B, R, C) cost without the B-scan prior
+    noise: np.ndarray  # (B,) robust gradient noise per image
+
+
+def _otsu_batch(s: np.ndarray, valid_from: np.ndarray) -> np.ndarray:
+    """Otsu's threshold of each image of s (B, R, C), over rows >= valid_from[b] (256 bins)."""
+    b = s.shape[0]
+    out = np.empty(b, dtype=np.float32)
+    for i in range(b):
+        img = s[i, valid_from[i] :: 2, ::2]  # a subsample is plenty for a histogram
+        if img.size == 0:
+            out[i] = np.inf
+            continue
+        lo, hi = float(img.min()), float(img.max())
+        if hi <= lo:
+            out[i] = hi
+            continue
+        q = ((img - lo) * (255.0 / (hi - lo))).astype(np.int32).ravel()
+        hist = np.bincount(q, minlength=256)[:256].astype(np.float64)
+        p = hist / hist.sum()
+        levels = np.arange(256, dtype=np.float64)
+        w0 = np.cumsum(p)
+        m0 = np.cumsum(p * levels)
+        w1 = 1.0 - w0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            between = (m0[-1] * w0 - m0) ** 2 / (w0 * w1)
+        between[~np.isfinite(between)] = -1.0
+        out[i] = lo + (int(np.argmax(between)) + 1) * (hi - lo) / 255.0
+    return out
+
+
+def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared:
+    b, r, c = stack.shape
+    sm = np.empty_like(stack)
+    pad = np.zeros(b, dtype=np.int64)
+    for i in range(b):
+        img, pad[i] = fill_padding(stack[i])
+        sm[i] = img if denoised else gaussian(img, opt.sigma_rows, opt.sigma_cols)
+    grad = np.zeros_like(sm)
+    np.subtract(sm[:, 2:], sm[:, :-2], out=grad[:, 1:-1])
+    grad *= 0.5
+    sub = grad[:, 1:-1:2, ::2].reshape(b, -1)
+    med = np.median(sub, axis=1, keepdims=True)
+    mad = np.median(np.abs(sub - med), axis=1) * 1.4826
+    span = sm.reshape(b, -1).max(axis=1) - sm.reshape(b, -1).min(axis=1)
+    noise = np.maximum(np.maximum(mad, 1e-3 * span), 1e-12).astype(np.float64)
+    floor = (3.0 * opt.min_snr * noise)[:, None].astype(np.float32)
+    gp = np.maximum(grad, 0.0)
+    base = gp / -np.maximum(gp.max(axis=1), floor)[:, None, :]
+    if opt.step_weight > 0:
+        # Coarse step contrast: mean of the w rows below minus mean of the w rows above. A thin
+        # faint membrane in the vitreous has a sharp edge but little sustained tissue under it.
+        w = int(opt.step_window)
+        cs = np.zeros((b, r + 1, c), dtype=np.float32)
+        np.cumsum(sm, axis=1, out=cs[:, 1:])
+        idx = np.arange(r)
+        hi = np.minimum(idx + 1 + w, r)
+        lo = np.maximum(idx - w, 0)
+        below = (cs[:, hi] - cs[:, np.minimum(idx + 1, r)]) / np.maximum(hi - idx - 1, 1)[None, :, None]
+        above = (cs[:, idx] - cs[:, lo]) / np.maximum(idx - lo, 1)[None, :, None]
+        step = np.maximum(below - above, 0.0)
+        step /= np.maximum(step.max(axis=1), floor)[:, None, :]
+        base = (1.0 - opt.step_weight) * base - opt.step_weight * step
+    rows = np.arange(r)[None, :, None]
+    m = opt.above_margin
+    if opt.above_weight > 0:
+        thr = _otsu_batch(sm, pad)
+        bright = sm > thr[:, None, None]
+        bright &= rows >= pad[:, None, None]
+        cum = np.cumsum(bright, axis=1, dtype=np.float32)
+        # above[row] = tissue-bright pixels in rows < row - m
+        above = np.zeros_like(cum)
+        if r > m + 1:
+            above[:, m + 1 :] = cum[:, : r - m - 1]
+        np.minimum(above * (1.0 / opt.above_pixels), 1.0, out=above)
+        above *= opt.above_weight
+        base += above
+    if pad.any():
+        base += (rows < (pad + m)[:, None, None]).astype(np.float32)
+    return _Prepared(grad, np.ascontiguousarray(base, dtype=np.float32), noise)
+
+
+def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: float) -> np.ndarray:
+    """Snaps each path row to the gradient peak within +-2 rows, then a parabola to sub-pixel."""
+    b, r, c = grad.shape
+    bi = np.arange(b)[:, None]
+    ci = np.arange(c)[None, :]
+    win = np.arange(-2, 3)
+    rows = np.clip(path[:, :, None] + win, 1, r - 2)  # (B, C, 5)
+    g = grad[bi[:, :, None], rows, ci[:, :, None]]
+    peak = np.take_along_axis(rows, np.argmax(g, axis=2)[:, :, None], axis=2)[:, :, 0]
+    peak = np.clip(peak, 1, r - 2)
+    g0 = grad[bi, peak, ci]
+    gm = grad[bi, peak - 1, ci]
+    gp = grad[bi, peak + 1, ci]
+    den = gm - 2.0 * g0 + gp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(den < 0, 0.5 * (gm - gp) / den, 0.0)
+    out = peak + np.clip(off, -1.0, 1.0)
+    credible = g0 > min_snr * noise[:, None]
+    return np.where(credible, out, np.nan)
+
+
+def _paths(base: np.ndarray, opt: RobustOptions, prior: np.ndarray | None = None) -> np.ndarray:
+    from .. import _core
+
+    table = _jump_table(opt.jump_costs)
+    if prior is None:
+        return _core.surface_paths(base, table)
+    pr = np.ascontiguousarray(prior, dtype=np.float32)
+    return _core.surface_paths(base, table, pr, float(opt.prior_weight), float(opt.prior_rows))
+
+
+def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progress: bool) -> np.ndarray:
+    prep = _prepare_progress(stack, opt, denoised, progress)
+    rows = _refine(prep.grad, _paths(prep.base, opt), prep.noise, opt.min_snr)
+    if stack.shape[0] > 1 and opt.prior_weight > 0 and opt.prior_bscans > 0:
+        # Continuity across B-scans: redo the search pulled towards the neighbours' surfaces.
+        prior = _neighbour_median(rows, opt.prior_bscans)
+        rows = _refine(prep.grad, _paths(prep.base, opt, prior), prep.noise, opt.min_snr)
+    return rows
+
+
+def _prepare_progress(stack, opt, denoised, progress):
+    if not progress or stack.shape[0] < 2:
+        return _prepare(stack, opt, denoised)
+    from tqdm import tqdm
+
+    parts = []
+    step = 8
+    with tqdm(total=stack.shape[0], desc="detecting surface", unit="B-scan", leave=False) as bar:
+        for i in range(0, stack.shape[0], step):
+            parts.append(_prepare(stack[i : i + step], opt, denoised))
+            bar.update(min(step, stack.shape[0] - i))
+    return _Prepared(
+        np.concatenate([p.grad for p in parts]),
+        np.concatenate([p.base for p in parts]),
+        np.concatenate([p.noise for p in parts]),
+    )
+
+
+def _neighbour_median(rows: np.ndarray, half: int) -> np.ndarray:
+    """Per column, the nan-median of the surfaces of the B-scans within +-half (excluding itself)."""
+    b = rows.shape[0]
+    cols = []
+    for d in range(-half, half + 1):
+        if d == 0:
+            continue
+        sh = np.full_like(rows, np.nan)
+        if d > 0:
+            sh[:-d] = rows[d:]
+        else:
+            sh[-d:] = rows[:d]
+        cols.append(sh)
+    st = np.stack(cols)
+    ok = np.isfinite(st).sum(axis=0) >= min(2, b - 1)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(st, axis=0)
+    return np.where(ok, med, np.nan)
+
+
+def _argmax_stack(stack: np.ndarray, denoised: bool, options: dict, full_scale: float, progress: bool) -> np.ndarray:
+    allowed = {"diameter", "sigma_color", "sigma_space"}
+    bad = sorted(set(options) - allowed)
+    if bad:
+        raise TypeError(f"detect_surface: unknown option {bad[0]!r} for method 'argmax' (known: {', '.join(sorted(allowed))})")
+    d = int(options.get("diameter", PAPER_DIAMETER))
+    sc = float(options.get("sigma_color", PAPER_SIGMA_COLOR))
+    ss = float(options.get("sigma_space", PAPER_SIGMA_SPACE))
+    out = np.empty((stack.shape[0], stack.shape[2]))
+    it = range(stack.shape[0])
+    if progress and stack.shape[0] > 1:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="detecting surface (argmax)", unit="B-scan", leave=False)
+    for i in it:
+        f = stack[i] if denoised else bilateral(stack[i], d, sc, ss, full_scale)
+        rows = np.argmax(f, axis=0).astype(np.float64)
+        flat = f.max(axis=0) <= f.min(axis=0)
+        rows[flat] = np.nan  # a constant column has no brightest pixel
+        out[i] = rows
+    return out
+
+
+def detect_surfaces(images, method: str = "robust", *, denoised: bool = False, full_scale: float = 255.0, progress: bool = False, **options) -> np.ndarray:
+    """Surface rows for every B-scan of a stack (continuity across B-scans for "robust").
+
+    Parameters
+    ----------
+    images : array_like, shape (n_bscans, rows, cols)
+    method : {"robust", "argmax"}
+    denoised : bool
+        True if the images are already denoised: "argmax" then skips its bilateral filter and
+        "robust" its Gaussian.
+    full_scale : float
+        Full-scale grey value (255 for 8-bit, 65535 for 16-bit); scales the bilateral filter's
+        sigma_color for "argmax".
+    progress : bool
+        tqdm progress bar.
+    **options
+        "robust": fields of :class:`RobustOptions`; "argmax": diameter, sigma_color, sigma_space.
+
+    Returns
+    -------
+    ndarray, shape (n_bscans, cols), float64
+        Sub-pixel surface row per column (row 0 = top), NaN where no credible surface.
+
+    Raises
+    ------
+    ValueError
+        Bad shape, non-finite pixels, unknown method or bad option values.
+    TypeError
+        Unknown option name.
+    """
+    stack = _as_stack(images)
+    if method == "argmax":
+        return _argmax_stack(stack, denoised, options, full_scale, progress)
+    if method == "robust":
+        return _robust_stack(stack, _options(options), denoised, progress).astype(np.float64)
+    raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+
+
+def detect_surface(image, method: str = "robust", *, denoised: bool = False, full_scale: float = 255.0, **options) -> np.ndarray:
+    """Surface row of each column of one B-scan.
+
+    Parameters
+    ----------
+    image : array_like, shape (rows, cols)
+        One B-scan, raw (not denoised) unless ``denoised=True``: each method applies its own
+        denoising ("argmax": the paper's bilateral filter; "robust": a small Gaussian).
+    method : {"robust", "argmax"}
+    denoised, full_scale, **options
+        As :func:`detect_surfaces`.
+
+    Returns
+    -------
+    ndarray, shape (cols,), float64
+        Sub-pixel row (row 0 = top) of the tissue surface in each column, NaN where no credible
+        surface was found.
+
+    Raises
+    ------
+    ValueError, TypeError
+        As :func:`detect_surfaces`.
+    """
+    a = np.asarray(image)
+    if a.ndim != 2:
+        raise ValueError(f"image: expected a 2-D B-scan (rows, cols), got shape {a.shape}")
+    return detect_surfaces(a[None], method, denoised=denoised, full_scale=full_scale, **options)[0]

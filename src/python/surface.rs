@@ -1,0 +1,66 @@
+//! Binding of [`crate::surface::min_cost_paths`].
+
+use super::convert::detached;
+use crate::surface::{min_cost_paths, Prior};
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyArray2, PyReadonlyArrayDyn};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+fn contiguous<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f32>) -> PyResult<&'a [f32]> {
+    a.as_slice()
+        .map_err(|_| PyValueError::new_err(format!("{arg}: expected a C-contiguous float32 array")))
+}
+
+/// Minimum-cost surface rows (n, cols) int64 through a (n, rows, cols) float32 cost stack.
+#[pyfunction]
+#[pyo3(signature = (cost, jump_costs, prior=None, prior_weight=0.0, prior_rows=1.0, parallel=true))]
+fn surface_paths<'py>(
+    py: Python<'py>,
+    cost: PyReadonlyArrayDyn<'py, f32>,
+    jump_costs: PyReadonlyArrayDyn<'py, f32>,
+    prior: Option<PyReadonlyArrayDyn<'py, f32>>,
+    prior_weight: f32,
+    prior_rows: f32,
+    parallel: bool,
+) -> PyResult<Bound<'py, PyArray2<i64>>> {
+    let sh = cost.as_array().shape().to_vec();
+    if sh.len() != 3 {
+        return Err(PyValueError::new_err(format!(
+            "cost: expected (n, rows, cols), got {} dimensions",
+            sh.len()
+        )));
+    }
+    let c = contiguous("cost", &cost)?;
+    let j = contiguous("jump_costs", &jump_costs)?;
+    let p = match &prior {
+        Some(a) => {
+            if a.as_array().shape() != [sh[0], sh[2]] {
+                return Err(PyValueError::new_err(format!(
+                    "prior: expected ({}, {}), got {:?}",
+                    sh[0],
+                    sh[2],
+                    a.as_array().shape()
+                )));
+            }
+            Some(contiguous("prior", a)?)
+        }
+        None => None,
+    };
+    let shape = [sh[0], sh[1], sh[2]];
+    let rows = detached(py, move || {
+        let pr = p.map(|rows| Prior {
+            rows,
+            weight: prior_weight,
+            saturation_rows: prior_rows,
+        });
+        min_cost_paths(c, shape, j, pr, parallel)
+    })?;
+    let out = Array2::from_shape_vec((shape[0], shape[2]), rows)
+        .map_err(|e| PyValueError::new_err(format!("surface_paths: {e}")))?;
+    Ok(out.into_pyarray(py))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(surface_paths, m)?)
+}
