@@ -142,19 +142,24 @@ fn path_one(
     // Column-major accumulated cost and the chosen predecessor offset (+jmax) per cell.
     let mut acc = vec![0f32; rows * cols];
     let mut back = vec![0u32; rows * cols];
-    let local = |row: usize, c: usize| -> f32 {
-        let mut v = img[row * cols + c];
-        if let Some((pr, w, s)) = prior {
+    // The cost of each column, contiguous (one strided gather per B-scan instead of per step).
+    let mut colmaj = vec![0f32; rows * cols];
+    for row in 0..rows {
+        for c in 0..cols {
+            colmaj[c * rows + row] = img[row * cols + c];
+        }
+    }
+    if let Some((pr, w, s)) = prior {
+        for c in 0..cols {
             let p = pr[c];
             if p.is_finite() {
-                v += w * ((row as f32 - p).abs() / s).min(1.0);
+                for row in 0..rows {
+                    colmaj[c * rows + row] += w * ((row as f32 - p).abs() / s).min(1.0);
+                }
             }
         }
-        v
-    };
-    for row in 0..rows {
-        acc[row] = local(row, 0);
     }
+    acc[..rows].copy_from_slice(&colmaj[..rows]);
     let mut best = vec![0f32; rows];
     let mut arg = vec![0u32; rows];
     for c in 1..cols {
@@ -174,8 +179,12 @@ fn path_one(
                 down,
             );
         }
-        for row in 0..rows {
-            acc[c * rows + row] = best[row] + local(row, c);
+        for ((a, b), l) in acc[c * rows..(c + 1) * rows]
+            .iter_mut()
+            .zip(&best)
+            .zip(&colmaj[c * rows..(c + 1) * rows])
+        {
+            *a = b + l;
         }
         back[c * rows..(c + 1) * rows].copy_from_slice(&arg);
     }
@@ -191,6 +200,167 @@ fn path_one(
         let off = back[c * rows + row] as usize;
         row = row + off - jmax;
         path[c - 1] = row as i64;
+    }
+}
+
+/// Settings of [`surface_cost`] (rows unless stated; see `cavityplan.oct.RobustOptions`).
+#[derive(Debug, Clone, Copy)]
+pub struct CostSettings {
+    /// Share of the coarse step contrast in the edge term (0..=1).
+    pub step_weight: f32,
+    /// Rows averaged below and above a candidate for the step contrast (>= 1).
+    pub step_window: usize,
+    /// Cost for tissue-bright pixels above a candidate, at saturation (>= 0).
+    pub above_weight: f32,
+    /// Bright pixels above at which that cost saturates (> 0).
+    pub above_pixels: f32,
+    /// Rows just above a candidate not counted as above it.
+    pub above_margin: usize,
+}
+
+/// Per-image inputs of [`surface_cost`].
+#[derive(Debug, Clone, Copy)]
+pub struct CostImage<'a> {
+    /// Smoothed B-scan, row-major (rows, cols).
+    pub img: &'a [f32],
+    /// Rows of device padding at the top.
+    pub pad: usize,
+    /// Tissue-bright threshold (Otsu) in image units.
+    pub bright_threshold: f32,
+    /// Lower bound of the per-column normalisers (a multiple of the gradient noise), > 0.
+    pub floor: f32,
+}
+
+/// The robust detector's cost image of one smoothed B-scan (row-major (rows, cols)):
+///
+/// ```text
+///   cost = -(1 - w) g / max_col(g) - w t / max_col(t) + a min(n_above / N, 1) + pad
+/// ```
+///
+/// with g the positive axial gradient, t the positive step contrast (mean of the
+/// `step_window` rows below minus the mean of as many above), n_above the
+/// tissue-bright pixels above the candidate (beyond `above_margin` rows, below the
+/// padding) and `pad` = 1 on the padding rows and `above_margin` rows below them.
+pub fn surface_cost(
+    images: &[CostImage<'_>],
+    rows: usize,
+    cols: usize,
+    s: &CostSettings,
+    parallel: bool,
+) -> Result<Vec<f32>> {
+    if rows < 3 || cols == 0 {
+        return Err(CoreError::arg(
+            "images",
+            format!("expected at least 3 rows and 1 column, got ({rows}, {cols})"),
+        ));
+    }
+    for (i, im) in images.iter().enumerate() {
+        if im.img.len() != rows * cols {
+            return Err(CoreError::arg(
+                "images",
+                format!(
+                    "image {i} holds {} values, expected {}",
+                    im.img.len(),
+                    rows * cols
+                ),
+            ));
+        }
+        if !(im.floor.is_finite() && im.floor > 0.0) {
+            return Err(CoreError::arg(
+                "floor",
+                format!("image {i}: must be finite and > 0, got {}", im.floor),
+            ));
+        }
+    }
+    if !(0.0..=1.0).contains(&s.step_weight)
+        || s.step_window == 0
+        || s.above_weight.is_nan()
+        || s.above_weight < 0.0
+        || s.above_pixels.is_nan()
+        || s.above_pixels <= 0.0
+    {
+        return Err(CoreError::arg(
+            "settings",
+            format!("need 0 <= step_weight <= 1, step_window >= 1, above_weight >= 0, above_pixels > 0; got {s:?}"),
+        ));
+    }
+    let mut out = vec![0f32; images.len() * rows * cols];
+    let one = |(b, dst): (usize, &mut [f32])| cost_one(&images[b], rows, cols, s, dst);
+    if parallel && images.len() > 1 {
+        out.par_chunks_mut(rows * cols).enumerate().for_each(one);
+    } else {
+        out.chunks_mut(rows * cols).enumerate().for_each(one);
+    }
+    Ok(out)
+}
+
+fn cost_one(im: &CostImage<'_>, rows: usize, cols: usize, s: &CostSettings, dst: &mut [f32]) {
+    let img = im.img;
+    // Column sums of rows 0..r (exclusive), f64 so long 16-bit columns stay exact enough.
+    let mut cs = vec![0f64; (rows + 1) * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            cs[(r + 1) * cols + c] = cs[r * cols + c] + img[r * cols + c] as f64;
+        }
+    }
+    let mut gmax = vec![0f32; cols];
+    let mut tmax = vec![0f32; cols];
+    let w = s.step_window;
+    let step = |r: usize, c: usize| -> f32 {
+        let hi = (r + 1 + w).min(rows);
+        let lo = r.saturating_sub(w);
+        let nb = (hi - (r + 1).min(rows)).max(1) as f64;
+        let na = (r - lo).max(1) as f64;
+        let below = (cs[hi * cols + c] - cs[(r + 1).min(rows) * cols + c]) / nb;
+        let above = (cs[r * cols + c] - cs[lo * cols + c]) / na;
+        ((below - above).max(0.0)) as f32
+    };
+    // Pass 1: edge terms and their per-column maxima (dst holds g, the step goes to tbuf).
+    let mut tbuf = vec![0f32; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            let g = if r == 0 || r == rows - 1 {
+                0.0
+            } else {
+                (0.5 * (img[(r + 1) * cols + c] - img[(r - 1) * cols + c])).max(0.0)
+            };
+            dst[r * cols + c] = g;
+            gmax[c] = gmax[c].max(g);
+            if s.step_weight > 0.0 {
+                let t = step(r, c);
+                tbuf[r * cols + c] = t;
+                tmax[c] = tmax[c].max(t);
+            }
+        }
+    }
+    let gn: Vec<f32> = gmax.iter().map(|g| 1.0 / g.max(im.floor)).collect();
+    let tn: Vec<f32> = tmax.iter().map(|t| 1.0 / t.max(im.floor)).collect();
+    // Pass 2: combine, with the bright-above count running down each column.
+    let mut bright_cum = vec![0f32; cols]; // bright pixels in rows pad..(r - margin - 1)
+    let m = s.above_margin;
+    let pad_rows = if im.pad > 0 { im.pad + m } else { 0 };
+    for r in 0..rows {
+        if r > m {
+            let rr = r - m - 1;
+            if rr >= im.pad {
+                for c in 0..cols {
+                    if img[rr * cols + c] > im.bright_threshold {
+                        bright_cum[c] += 1.0;
+                    }
+                }
+            }
+        }
+        for c in 0..cols {
+            let i = r * cols + c;
+            let mut v = -(1.0 - s.step_weight) * dst[i] * gn[c] - s.step_weight * tbuf[i] * tn[c];
+            if s.above_weight > 0.0 {
+                v += s.above_weight * (bright_cum[c] / s.above_pixels).min(1.0);
+            }
+            if r < pad_rows {
+                v += 1.0;
+            }
+            dst[i] = v;
+        }
     }
 }
 

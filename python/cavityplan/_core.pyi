@@ -31,3 +31,15 @@ def surface_paths(
     prior_rows: float = 1.0,
     parallel: bool = True,
 ) -> npt.NDArray[np.int64]: ...
+def surface_cost_stack(
+    images: npt.NDArray[np.float32],
+    pad: npt.NDArray[np.int64],
+    bright_threshold: npt.NDArray[np.float32],
+    floor: npt.NDArray[np.float32],
+    step_weight: float,
+    step_window: int,
+    above_weight: float,
+    above_pixels: float,
+    above_margin: int,
+    parallel: bool = True,
+) -> npt.NDArray[np.float32]: ...

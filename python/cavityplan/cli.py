@@ -51,7 +51,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
     paths = rec.save(args.output, images=scan.images, overwrite=args.overwrite)
     s = rec.summary()
     print(json.dumps({k: s[k] for k in ("scan", "method", "grid", "detected_fraction", "points", "cavity_cells", "cavity_max_depth_mm", "cavity_volume_mm3")}, indent=1))
-    for name, path in paths.items():
+    for path in paths.values():
         print(f"wrote {path}")
     return 0
 

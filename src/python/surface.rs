@@ -1,9 +1,9 @@
 //! Binding of [`crate::surface::min_cost_paths`].
 
 use super::convert::detached;
-use crate::surface::{min_cost_paths, Prior};
-use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArrayDyn};
+use crate::surface::{min_cost_paths, surface_cost, CostImage, CostSettings, Prior};
+use numpy::ndarray::{Array2, Array3};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArrayDyn};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -61,6 +61,78 @@ fn surface_paths<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// The robust detector's cost stack (n, rows, cols) float32 from smoothed B-scans.
+#[pyfunction]
+#[pyo3(signature = (images, pad, bright_threshold, floor, step_weight, step_window, above_weight, above_pixels, above_margin, parallel=true))]
+#[allow(clippy::too_many_arguments)]
+fn surface_cost_stack<'py>(
+    py: Python<'py>,
+    images: PyReadonlyArrayDyn<'py, f32>,
+    pad: PyReadonlyArrayDyn<'py, i64>,
+    bright_threshold: PyReadonlyArrayDyn<'py, f32>,
+    floor: PyReadonlyArrayDyn<'py, f32>,
+    step_weight: f32,
+    step_window: usize,
+    above_weight: f32,
+    above_pixels: f32,
+    above_margin: usize,
+    parallel: bool,
+) -> PyResult<Bound<'py, PyArray3<f32>>> {
+    let sh = images.as_array().shape().to_vec();
+    if sh.len() != 3 {
+        return Err(PyValueError::new_err(format!(
+            "images: expected (n, rows, cols), got {} dimensions",
+            sh.len()
+        )));
+    }
+    let (n, rows, cols) = (sh[0], sh[1], sh[2]);
+    let img = contiguous("images", &images)?;
+    let thr = contiguous("bright_threshold", &bright_threshold)?;
+    let fl = contiguous("floor", &floor)?;
+    let pd = pad
+        .as_slice()
+        .map_err(|_| PyValueError::new_err("pad: expected a C-contiguous int64 array"))?;
+    for (name, len) in [
+        ("pad", pd.len()),
+        ("bright_threshold", thr.len()),
+        ("floor", fl.len()),
+    ] {
+        if len != n {
+            return Err(PyValueError::new_err(format!(
+                "{name}: expected ({n},), got {len} values"
+            )));
+        }
+    }
+    if let Some(i) = pd.iter().position(|&p| p < 0) {
+        return Err(PyValueError::new_err(format!(
+            "pad: entry {i} is negative ({})",
+            pd[i]
+        )));
+    }
+    let settings = CostSettings {
+        step_weight,
+        step_window,
+        above_weight,
+        above_pixels,
+        above_margin,
+    };
+    let out = detached(py, move || {
+        let ims: Vec<CostImage<'_>> = (0..n)
+            .map(|b| CostImage {
+                img: &img[b * rows * cols..(b + 1) * rows * cols],
+                pad: pd[b] as usize,
+                bright_threshold: thr[b],
+                floor: fl[b],
+            })
+            .collect();
+        surface_cost(&ims, rows, cols, &settings, parallel)
+    })?;
+    let arr = Array3::from_shape_vec((n, rows, cols), out)
+        .map_err(|e| PyValueError::new_err(format!("surface_cost_stack: {e}")))?;
+    Ok(arr.into_pyarray(py))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(surface_paths, m)?)
+    m.add_function(wrap_pyfunction!(surface_paths, m)?)?;
+    m.add_function(wrap_pyfunction!(surface_cost_stack, m)?)
 }

@@ -69,9 +69,16 @@ def clean_height_map(
     outliers = np.zeros_like(valid)
     if valid.sum() < 3:
         return np.where(valid, z, np.nan), outliers
-    filled = _nearest_fill(np.where(valid, z, 0.0), valid)
+    # Detrend by a least-squares plane first: at the borders a median window is one-sided, and
+    # on a tilted surface its median would differ from the centre by the slope.
+    jj, ii = np.nonzero(valid)
+    a = np.column_stack([np.ones(jj.size), jj, ii]).astype(np.float64)
+    coef = np.linalg.lstsq(a, z[valid], rcond=None)[0]
+    jg, ig = np.mgrid[0 : z.shape[0], 0 : z.shape[1]]
+    trend = coef[0] + coef[1] * jg + coef[2] * ig
+    filled = _nearest_fill(np.where(valid, z - trend, 0.0), valid)
     win = (max(1, min(outlier_window[0], z.shape[0])), max(1, min(outlier_window[1], z.shape[1])))
-    med = ndimage.median_filter(filled, size=win, mode="nearest")
+    med = ndimage.median_filter(filled, size=win, mode="nearest") + trend
     res = (z - med)[valid]
     sigma = 1.4826 * float(np.median(np.abs(res - np.median(res))))
     thr = max(outlier_k * sigma, outlier_min)

@@ -62,6 +62,11 @@ def bilateral(
     a = _as_image(image)
     if not (sigma_color > 0 and sigma_space > 0 and full_scale > 0):
         raise ValueError(f"sigma_color, sigma_space, full_scale: must be > 0, got {sigma_color}, {sigma_space}, {full_scale}")
+    if full_scale == 255.0 and a.min() >= 0 and a.max() <= 255 and np.array_equal(a, np.rint(a)):
+        # 8-bit data: filter it as 8-bit, exactly the paper's OpenCV call (OpenCV's 8-bit and
+        # float kernels differ slightly).
+        out = cv2.bilateralFilter(a.astype(np.uint8), int(diameter), float(sigma_color), float(sigma_space))
+        return out.astype(np.float32)
     return cv2.bilateralFilter(np.ascontiguousarray(a), int(diameter), float(sigma_color) * full_scale / 255.0, float(sigma_space))
 
 

@@ -48,7 +48,11 @@ class RobustOptions:
     Attributes
     ----------
     sigma_rows, sigma_cols : float
-        Gaussian pre-smoothing (skipped when the input is already denoised).
+        Gaussian pre-smoothing of the cost image (skipped when the input is already denoised).
+    refine_sigma_cols : float
+        Lateral sigma of the image whose gradient places the sub-pixel row. Kept small: lateral
+        smoothing smears a sloped edge vertically (a 2.5 px/column wall with sigma_cols = 2 loses
+        ~1.7 px at p95).
     min_snr : float
         A column's surface is credible when the axial gradient at it exceeds ``min_snr`` times the
         image's robust gradient noise (MAD); otherwise NaN.
@@ -74,6 +78,7 @@ class RobustOptions:
 
     sigma_rows: float = 1.5
     sigma_cols: float = 2.0
+    refine_sigma_cols: float = 1.0
     min_snr: float = 4.0
     above_weight: float = 1.0
     above_pixels: float = 8.0
@@ -86,7 +91,7 @@ class RobustOptions:
     prior_bscans: int = 2
 
     def __post_init__(self):
-        for f in ("sigma_rows", "sigma_cols", "above_pixels", "prior_rows"):
+        for f in ("sigma_rows", "sigma_cols", "refine_sigma_cols", "above_pixels", "prior_rows"):
             if not getattr(self, f) > 0:
                 raise ValueError(f"{f}: must be > 0, got {getattr(self, f)}")
         for f in ("min_snr", "above_weight", "prior_weight"):
@@ -133,9 +138,9 @@ def _jump_table(jump_costs) -> np.ndarray:
 
 @dataclass
 class _Prepared:
-    grad: np.ndarray  # (B, R, C) axial gradient of the smoothed image
+    grad: np.ndarray  # (B, R, C) axial gradient of the lightly smoothed image (for refinement)
     base: np.ndarray  # (B, R, C) cost without the B-scan prior
-    noise: np.ndarray  # (B,) robust gradient noise per image
+    noise: np.ndarray  # (B,) robust noise of that gradient per image
 
 
 def _otsu_batch(s: np.ndarray, valid_from: np.ndarray) -> np.ndarray:
@@ -165,59 +170,58 @@ def _otsu_batch(s: np.ndarray, valid_from: np.ndarray) -> np.ndarray:
     return out
 
 
-def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared:
-    b, r, c = stack.shape
+def _mad_noise(img: np.ndarray) -> np.ndarray:
+    """Robust (MAD) noise of each image's axial central-difference gradient, (B,).
+
+    Taken on every 4th row and column (plenty for a median); floored at 1e-3 of the image's
+    range so that a noise-free image still has a finite scale.
+    """
+    b = img.shape[0]
+    sub = (0.5 * (img[:, 2::4, ::4] - img[:, :-2:4, ::4])).reshape(b, -1)
+    med = np.median(sub, axis=1, keepdims=True)
+    mad = np.median(np.abs(sub - med), axis=1) * 1.4826
+    flat = img.reshape(b, -1)
+    span = flat.max(axis=1) - flat.min(axis=1)
+    return np.maximum(np.maximum(mad, 1e-3 * span), 1e-12).astype(np.float64)
+
+
+def _smooth(stack: np.ndarray, opt: RobustOptions, denoised: bool):
+    """Padding-filled images smoothed for the cost (sm) and for the sub-pixel step (fine)."""
+    b = stack.shape[0]
     sm = np.empty_like(stack)
+    fine = np.empty_like(stack)
     pad = np.zeros(b, dtype=np.int64)
     for i in range(b):
         img, pad[i] = fill_padding(stack[i])
         sm[i] = img if denoised else gaussian(img, opt.sigma_rows, opt.sigma_cols)
-    grad = np.zeros_like(sm)
-    np.subtract(sm[:, 2:], sm[:, :-2], out=grad[:, 1:-1])
-    grad *= 0.5
-    sub = grad[:, 1:-1:2, ::2].reshape(b, -1)
-    med = np.median(sub, axis=1, keepdims=True)
-    mad = np.median(np.abs(sub - med), axis=1) * 1.4826
-    span = sm.reshape(b, -1).max(axis=1) - sm.reshape(b, -1).min(axis=1)
-    noise = np.maximum(np.maximum(mad, 1e-3 * span), 1e-12).astype(np.float64)
-    floor = (3.0 * opt.min_snr * noise)[:, None].astype(np.float32)
-    gp = np.maximum(grad, 0.0)
-    base = gp / -np.maximum(gp.max(axis=1), floor)[:, None, :]
-    if opt.step_weight > 0:
-        # Coarse step contrast: mean of the w rows below minus mean of the w rows above. A thin
-        # faint membrane in the vitreous has a sharp edge but little sustained tissue under it.
-        w = int(opt.step_window)
-        cs = np.zeros((b, r + 1, c), dtype=np.float32)
-        np.cumsum(sm, axis=1, out=cs[:, 1:])
-        idx = np.arange(r)
-        hi = np.minimum(idx + 1 + w, r)
-        lo = np.maximum(idx - w, 0)
-        below = (cs[:, hi] - cs[:, np.minimum(idx + 1, r)]) / np.maximum(hi - idx - 1, 1)[None, :, None]
-        above = (cs[:, idx] - cs[:, lo]) / np.maximum(idx - lo, 1)[None, :, None]
-        step = np.maximum(below - above, 0.0)
-        step /= np.maximum(step.max(axis=1), floor)[:, None, :]
-        base = (1.0 - opt.step_weight) * base - opt.step_weight * step
-    rows = np.arange(r)[None, :, None]
-    m = opt.above_margin
-    if opt.above_weight > 0:
-        thr = _otsu_batch(sm, pad)
-        bright = sm > thr[:, None, None]
-        bright &= rows >= pad[:, None, None]
-        cum = np.cumsum(bright, axis=1, dtype=np.float32)
-        # above[row] = tissue-bright pixels in rows < row - m
-        above = np.zeros_like(cum)
-        if r > m + 1:
-            above[:, m + 1 :] = cum[:, : r - m - 1]
-        np.minimum(above * (1.0 / opt.above_pixels), 1.0, out=above)
-        above *= opt.above_weight
-        base += above
-    if pad.any():
-        base += (rows < (pad + m)[:, None, None]).astype(np.float32)
-    return _Prepared(grad, np.ascontiguousarray(base, dtype=np.float32), noise)
+        fine[i] = img if denoised else gaussian(img, opt.sigma_rows, opt.refine_sigma_cols)
+    return sm, fine, pad
+
+
+def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared:
+    from .. import _core
+
+    sm, fine, pad = _smooth(stack, opt, denoised)
+    floor = (3.0 * opt.min_snr * _mad_noise(sm)).astype(np.float32)
+    thr = _otsu_batch(sm, pad) if opt.above_weight > 0 else np.full(sm.shape[0], np.inf, np.float32)
+    # The cost image (see cavityplan/src/surface.rs, surface_cost): normalised fine gradient and
+    # coarse step contrast, tissue-bright pixels above, padding rows.
+    base = _core.surface_cost_stack(
+        sm, pad, thr.astype(np.float32), floor, float(opt.step_weight), int(opt.step_window), float(opt.above_weight), float(opt.above_pixels), int(opt.above_margin)
+    )
+    fgrad = np.zeros_like(fine)
+    np.subtract(fine[:, 2:], fine[:, :-2], out=fgrad[:, 1:-1])
+    fgrad *= 0.5
+    return _Prepared(fgrad, base, _mad_noise(fine))
 
 
 def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: float) -> np.ndarray:
-    """Snaps each path row to the gradient peak within +-2 rows, then a parabola to sub-pixel."""
+    """Snaps each path row to the gradient peak within +-2 rows, then sub-pixel interpolation.
+
+    The gradient of a Gaussian-blurred step is a Gaussian, so a parabola through the logs of the
+    three samples around the peak is exact for it (a plain parabola locks towards pixel centres);
+    where a sample is not positive the plain parabola is used.
+    """
     b, r, c = grad.shape
     bi = np.arange(b)[:, None]
     ci = np.arange(c)[None, :]
@@ -232,6 +236,10 @@ def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: floa
     den = gm - 2.0 * g0 + gp
     with np.errstate(divide="ignore", invalid="ignore"):
         off = np.where(den < 0, 0.5 * (gm - gp) / den, 0.0)
+        pos = (gm > 0) & (g0 > 0) & (gp > 0)
+        lm, l0, lp = (np.log(np.where(pos, v, 1.0)) for v in (gm, g0, gp))
+        lden = lm - 2.0 * l0 + lp
+        off = np.where(pos & (lden < 0), 0.5 * (lm - lp) / lden, off)
     out = peak + np.clip(off, -1.0, 1.0)
     credible = g0 > min_snr * noise[:, None]
     return np.where(credible, out, np.nan)
