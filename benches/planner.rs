@@ -1,2 +1,112 @@
-//! Criterion benches of the planner module (filled in by its issue).
-fn main() {}
+//! Criterion benches of the planner: one solve of a Table II case, and the 225 cases of the
+//! paper protocol batched over all cores (throughput in solves per second).
+use cavityplan::kinematics::{forward, Config};
+use cavityplan::planner::{self, Constraints, Job, Problem, Settings};
+use cavityplan::DepthNet;
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::hint::black_box;
+
+/// 660 points uniform on the disk of radius 1.5 mm at z = 0 (as the Table II surface).
+fn surface(rng: &mut ChaCha8Rng) -> Vec<[f64; 3]> {
+    (0..660)
+        .map(|_| {
+            let r = 1.5 * rng.random_range(0.0f64..1.0).sqrt();
+            let a = rng.random_range(0.0..std::f64::consts::TAU);
+            [r * a.cos(), r * a.sin(), 0.0]
+        })
+        .collect()
+}
+
+/// slp_medium_deep: half-depth radius 0.5 mm, 0.6 mm deep.
+fn net() -> DepthNet {
+    let (w1, b1) = (6.0f64, 2.0f64);
+    let alpha = 2.0 / (1.0 - (b1 - w1).tanh());
+    DepthNet::new(
+        vec![w1],
+        vec![b1],
+        vec![-alpha],
+        alpha - 1.0,
+        [0.0, 1.5],
+        [0.0, 0.6],
+    )
+    .expect("valid net")
+}
+
+fn rot(tx: f64, ty: f64) -> [f64; 3] {
+    // R_x(tx) R_y(ty) (0, 0, -1)
+    let (a, b) = (tx.to_radians(), ty.to_radians());
+    [-b.sin(), a.sin() * b.cos(), -a.cos() * b.cos()]
+}
+
+#[allow(clippy::type_complexity)]
+fn cases(rng: &mut ChaCha8Rng) -> Vec<([f64; 6], [f64; 6])> {
+    let ang = [-30.0, -15.0, 0.0, 15.0, 30.0];
+    let off = [-15.0, 0.0, 15.0];
+    let mut out = vec![];
+    for &tx in &ang {
+        for &ty in &ang {
+            let g = rot(tx, ty);
+            for &dx in &off {
+                for &dy in &off {
+                    let v = rot(tx + dx, ty + dy);
+                    let sx = rng.random_range(-0.5..0.5);
+                    let sy = rng.random_range(-0.5..0.5);
+                    out.push((
+                        [0.0, 0.0, 0.0, g[0], g[1], g[2]],
+                        [sx, sy, 0.0, v[0], v[1], v[2]],
+                    ));
+                }
+            }
+        }
+    }
+    out
+}
+
+fn bench(c: &mut Criterion) {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let pts = surface(&mut rng);
+    let n = net();
+    let cons = Constraints::paper(
+        [-2.0, -2.0, f64::NEG_INFINITY, -1.0, -1.0, -1.0],
+        [2.0, 2.0, f64::INFINITY, 1.0, 1.0, 1.0],
+        0.0,
+    )
+    .expect("constraints");
+    let cs = cases(&mut rng);
+    let targets: Vec<Vec<[f64; 3]>> = cs
+        .iter()
+        .map(|(g, _)| {
+            forward(&pts, &Config::from_x(g).expect("cfg"), &n, false)
+                .expect("fk")
+                .points
+        })
+        .collect();
+    let st = Settings::default();
+    let mut g = c.benchmark_group("planner");
+    // One solve: a tilted truth (15, -15 degrees) from a (-15, 0) degree offset start.
+    let k = 3 * 9 * 5 + 3; // truth (15, -30) degrees, start offset (0, -15) degrees
+    let one = Problem::new(&pts, &targets[k], &n, &cons).expect("problem");
+    let x0 = cs[k].1;
+    g.bench_function("plan_one_paper_case_m660", |b| {
+        b.iter(|| planner::plan(black_box(&one), &x0, &st).expect("plan"))
+    });
+    let jobs: Vec<Job> = cs
+        .iter()
+        .zip(&targets)
+        .map(|((_, x0), tg)| Job {
+            problem: Problem::new(&pts, tg, &n, &cons).expect("problem"),
+            x0: *x0,
+        })
+        .collect();
+    g.throughput(Throughput::Elements(jobs.len() as u64));
+    g.sample_size(20);
+    g.bench_function("plan_many_225_paper_cases_m660", |b| {
+        b.iter(|| planner::plan_many(black_box(&jobs), &st))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

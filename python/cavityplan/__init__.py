@@ -8,14 +8,18 @@ z points up, out of the tissue; the incident vector points into it.
 from . import _core
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
+from .planning import PlanResult, plan, plan_many
 
 __version__ = _core.__version__
 
 __all__ = [
     "LEVER",
     "DepthModel",
+    "PlanResult",
     "PredictedCavity",
     "cavity_jacobian",
     "normal_equations",
+    "plan",
+    "plan_many",
     "predict_cavity",
 ]

@@ -1,7 +1,415 @@
-//! Bindings of [`crate::planner`].
+//! Bindings of [`crate::planner`]. Constraint matrices arrive as (k, 6) float64 arrays (k may
+//! be 0) in the paper's form A X + b = 0 / A X + b <= 0; bounds as 6-vectors with +-inf for
+//! "no bound". Results go back as dicts that `cavityplan.planning` wraps in `PlanResult`.
 
+use super::convert::{detached, points, to_py, vector};
+use super::depth::PyDepthNet;
+use crate::planner::{self, Constraints, Job, Mode, PlanResult, Problem, Settings};
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyReadonlyArrayDyn};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+/// (k, 6) rows, finite, naming `arg`.
+fn rows6(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 6]>> {
+    let v = a.as_array();
+    let sh = v.shape();
+    if sh.len() != 2 || sh[1] != 6 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (k, 6), got {sh:?}"
+        )));
+    }
+    let mut out = Vec::with_capacity(sh[0]);
+    for (i, r) in v.outer_iter().enumerate() {
+        let row = [r[0], r[1], r[2], r[3], r[4], r[5]];
+        if row.iter().any(|x| !x.is_finite()) {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: row {i} holds a non-finite value"
+            )));
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+/// A 6-vector of bounds: +-inf allowed, NaN rejected.
+fn bounds6(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; 6]> {
+    let v = a.as_array();
+    if v.ndim() != 1 || v.len() != 6 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (6,), got {:?}",
+            v.shape()
+        )));
+    }
+    let mut out = [0.0; 6];
+    for (o, x) in out.iter_mut().zip(v.iter()) {
+        if x.is_nan() {
+            return Err(PyValueError::new_err(format!("{arg}: contains NaN")));
+        }
+        *o = *x;
+    }
+    Ok(out)
+}
+
+fn vecn(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>, n: usize) -> PyResult<Vec<f64>> {
+    let v = a.as_array();
+    if v.ndim() != 1 || v.len() != n {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected ({n},) to match its matrix, got {:?}",
+            v.shape()
+        )));
+    }
+    let out: Vec<f64> = v.iter().copied().collect();
+    crate::error::check_finite(arg, &out).map_err(to_py)?;
+    Ok(out)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn constraints(
+    lower: &PyReadonlyArrayDyn<'_, f64>,
+    upper: &PyReadonlyArrayDyn<'_, f64>,
+    eq_a: &PyReadonlyArrayDyn<'_, f64>,
+    eq_b: &PyReadonlyArrayDyn<'_, f64>,
+    ineq_a: &PyReadonlyArrayDyn<'_, f64>,
+    ineq_b: &PyReadonlyArrayDyn<'_, f64>,
+) -> PyResult<Constraints> {
+    let lo = bounds6("lower", lower)?;
+    let hi = bounds6("upper", upper)?;
+    let ea = rows6("equality", eq_a)?;
+    let eb = vecn("equality", eq_b, ea.len())?;
+    let ia = rows6("inequalities", ineq_a)?;
+    let ib = vecn("inequalities", ineq_b, ia.len())?;
+    let eq: Vec<([f64; 6], f64)> = ea.into_iter().zip(eb).collect();
+    let iq: Vec<([f64; 6], f64)> = ia.into_iter().zip(ib).collect();
+    Constraints::new(lo, hi, &eq, &iq).map_err(to_py)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn settings(
+    mode: &str,
+    tol: f64,
+    gtol: f64,
+    max_iter: usize,
+    recover: bool,
+    max_restarts: usize,
+    coarse: bool,
+) -> PyResult<Settings> {
+    let s = Settings {
+        mode: Mode::parse(mode).map_err(to_py)?,
+        tol,
+        gtol,
+        max_iter,
+        recover,
+        max_restarts,
+        coarse,
+        ..Settings::default()
+    };
+    s.validate().map_err(to_py)?;
+    Ok(s)
+}
+
+fn result_dict<'py>(py: Python<'py>, r: &PlanResult) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("x", r.x.to_vec().into_pyarray(py))?;
+    d.set_item("status", r.status.name())?;
+    d.set_item("status_code", r.status.code())?;
+    d.set_item("success", r.success)?;
+    d.set_item("message", r.message.clone())?;
+    d.set_item("nit", r.nit)?;
+    d.set_item("nfev", r.nfev)?;
+    d.set_item("cost", r.cost)?;
+    d.set_item("grad_norm", r.grad_norm)?;
+    d.set_item("constraint_violation", r.constraint_violation)?;
+    d.set_item("flat_cost", r.flat_cost)?;
+    d.set_item("restarts", r.restarts)?;
+    d.set_item("time_s", r.time_s)?;
+    Ok(d)
+}
+
+/// plan(pre_points, targets, net, x0, lower, upper, eq_a, eq_b, ineq_a, ineq_b, ...) -> dict
+#[pyfunction]
+#[pyo3(signature = (pre_points, targets, net, x0, lower, upper, eq_a, eq_b, ineq_a, ineq_b,
+    mode = "free", tol = 1e-10, gtol = 1e-10, max_iter = 100, recover = true, max_restarts = 6,
+    coarse = true, trace = false))]
+#[allow(clippy::too_many_arguments)]
+fn plan<'py>(
+    py: Python<'py>,
+    pre_points: PyReadonlyArrayDyn<'py, f64>,
+    targets: PyReadonlyArrayDyn<'py, f64>,
+    net: &PyDepthNet,
+    x0: PyReadonlyArrayDyn<'py, f64>,
+    lower: PyReadonlyArrayDyn<'py, f64>,
+    upper: PyReadonlyArrayDyn<'py, f64>,
+    eq_a: PyReadonlyArrayDyn<'py, f64>,
+    eq_b: PyReadonlyArrayDyn<'py, f64>,
+    ineq_a: PyReadonlyArrayDyn<'py, f64>,
+    ineq_b: PyReadonlyArrayDyn<'py, f64>,
+    mode: &str,
+    tol: f64,
+    gtol: f64,
+    max_iter: usize,
+    recover: bool,
+    max_restarts: usize,
+    coarse: bool,
+    trace: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let pts = points("pre_points", &pre_points)?;
+    let tgs = points("targets", &targets)?;
+    let x = vector::<6>("x0", &x0)?;
+    let cons = constraints(&lower, &upper, &eq_a, &eq_b, &ineq_a, &ineq_b)?;
+    let st = settings(mode, tol, gtol, max_iter, recover, max_restarts, coarse)?;
+    let n = &net.inner;
+    let (res, iterates) = detached(py, || {
+        let problem = Problem::new(&pts, &tgs, n, &cons)?;
+        let mut its: Vec<[f64; 6]> = Vec::new();
+        let res = if trace {
+            let mut obs = |x: &[f64; 6]| its.push(*x);
+            planner::plan_observed(&problem, &x, &st, Some(&mut obs))?
+        } else {
+            planner::plan(&problem, &x, &st)?
+        };
+        Ok((res, its))
+    })?;
+    let d = result_dict(py, &res)?;
+    if trace {
+        let k = iterates.len();
+        let a = Array2::from_shape_vec((k, 6), iterates.into_iter().flatten().collect())
+            .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
+        d.set_item("iterates", a.into_pyarray(py))?;
+    }
+    Ok(d)
+}
+
+/// (N, M, 3) or (M, 3) as N point sets (N given, or taken from the array).
+fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f64; 3]>>> {
+    let v = a.as_array();
+    match v.ndim() {
+        2 => Ok(vec![points(arg, a)?]),
+        3 => {
+            let sh = v.shape();
+            if sh[2] != 3 || sh[1] == 0 {
+                return Err(PyValueError::new_err(format!(
+                    "{arg}: expected (N, M, 3) with M >= 1, got {sh:?}"
+                )));
+            }
+            let mut out = Vec::with_capacity(sh[0]);
+            for (n, set) in v.outer_iter().enumerate() {
+                let mut pts = Vec::with_capacity(sh[1]);
+                for (k, r) in set.outer_iter().enumerate() {
+                    let p = [r[0], r[1], r[2]];
+                    if p.iter().any(|x| !x.is_finite()) {
+                        return Err(PyValueError::new_err(format!(
+                            "{arg}: set {n} row {k} holds a non-finite value {p:?}"
+                        )));
+                    }
+                    pts.push(p);
+                }
+                out.push(pts);
+            }
+            Ok(out)
+        }
+        _ => Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3) or (N, M, 3), got {:?}",
+            v.shape()
+        ))),
+    }
+}
+
+/// plan_many(pre_points (M,3)|(N,M,3), targets (M,3)|(N,M,3), net, x0 (6,)|(N,6), ...) -> [dict]
+#[pyfunction]
+#[pyo3(signature = (pre_points, targets, net, x0, lower, upper, eq_a, eq_b, ineq_a, ineq_b,
+    mode = "free", tol = 1e-10, gtol = 1e-10, max_iter = 100, recover = true, max_restarts = 6,
+    coarse = true))]
+#[allow(clippy::too_many_arguments)]
+fn plan_many<'py>(
+    py: Python<'py>,
+    pre_points: PyReadonlyArrayDyn<'py, f64>,
+    targets: PyReadonlyArrayDyn<'py, f64>,
+    net: &PyDepthNet,
+    x0: PyReadonlyArrayDyn<'py, f64>,
+    lower: PyReadonlyArrayDyn<'py, f64>,
+    upper: PyReadonlyArrayDyn<'py, f64>,
+    eq_a: PyReadonlyArrayDyn<'py, f64>,
+    eq_b: PyReadonlyArrayDyn<'py, f64>,
+    ineq_a: PyReadonlyArrayDyn<'py, f64>,
+    ineq_b: PyReadonlyArrayDyn<'py, f64>,
+    mode: &str,
+    tol: f64,
+    gtol: f64,
+    max_iter: usize,
+    recover: bool,
+    max_restarts: usize,
+    coarse: bool,
+) -> PyResult<Vec<Bound<'py, PyDict>>> {
+    let ps = point_sets("pre_points", &pre_points)?;
+    let ts = point_sets("targets", &targets)?;
+    let xv = x0.as_array();
+    let xs: Vec<[f64; 6]> = match xv.ndim() {
+        1 => vec![vector::<6>("x0", &x0)?],
+        2 if xv.shape()[1] == 6 => {
+            let mut out = Vec::new();
+            for (i, r) in xv.outer_iter().enumerate() {
+                let x = [r[0], r[1], r[2], r[3], r[4], r[5]];
+                if x.iter().any(|v| !v.is_finite()) {
+                    return Err(PyValueError::new_err(format!(
+                        "x0: row {i} holds a non-finite value"
+                    )));
+                }
+                out.push(x);
+            }
+            out
+        }
+        _ => {
+            return Err(PyValueError::new_err(format!(
+                "x0: expected (6,) or (N, 6), got {:?}",
+                xv.shape()
+            )))
+        }
+    };
+    let n = [ps.len(), ts.len(), xs.len()]
+        .into_iter()
+        .max()
+        .unwrap_or(1);
+    for (arg, len) in [
+        ("pre_points", ps.len()),
+        ("targets", ts.len()),
+        ("x0", xs.len()),
+    ] {
+        if len != 1 && len != n {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: batch size {len} does not match the batch size {n} of the other arguments"
+            )));
+        }
+    }
+    // Bounds (6,) or (N, 6), equality offsets (k,) or (N, k): one constraint set per job.
+    let lo = batch_rows("lower", &lower, 6, n, true)?;
+    let hi = batch_rows("upper", &upper, 6, n, true)?;
+    let ea = rows6("equality", &eq_a)?;
+    let eb = batch_rows("equality", &eq_b, ea.len(), n, false)?;
+    let ia = rows6("inequalities", &ineq_a)?;
+    let ib = vecn("inequalities", &ineq_b, ia.len())?;
+    let iq: Vec<([f64; 6], f64)> = ia.into_iter().zip(ib).collect();
+    let mut cons = Vec::with_capacity(n);
+    for i in 0..n {
+        let l = &lo[pick_len(lo.len(), i)];
+        let h = &hi[pick_len(hi.len(), i)];
+        let e = &eb[pick_len(eb.len(), i)];
+        let eq: Vec<([f64; 6], f64)> = ea.iter().copied().zip(e.iter().copied()).collect();
+        let c = Constraints::new(
+            [l[0], l[1], l[2], l[3], l[4], l[5]],
+            [h[0], h[1], h[2], h[3], h[4], h[5]],
+            &eq,
+            &iq,
+        )
+        .map_err(to_py)?;
+        cons.push(c);
+    }
+    let st = settings(mode, tol, gtol, max_iter, recover, max_restarts, coarse)?;
+    let net_ref = &net.inner;
+    let pick = pick_len;
+    let results = detached(py, || {
+        let mut jobs = Vec::with_capacity(n);
+        for i in 0..n {
+            let problem = Problem::new(
+                &ps[pick(ps.len(), i)],
+                &ts[pick(ts.len(), i)],
+                net_ref,
+                &cons[i],
+            )?;
+            jobs.push(Job {
+                problem,
+                x0: xs[pick(xs.len(), i)],
+            });
+        }
+        planner::plan_many(&jobs, &st)
+            .into_iter()
+            .collect::<crate::Result<Vec<_>>>()
+    })?;
+    results.iter().map(|r| result_dict(py, r)).collect()
+}
+
+fn pick_len(len: usize, i: usize) -> usize {
+    if len == 1 {
+        0
+    } else {
+        i
+    }
+}
+
+/// (w,) or (N, w) rows; `allow_inf` admits +-inf (bounds), NaN is always rejected. A (w,)
+/// array is shared by the whole batch; w = 0 gives one empty row.
+fn batch_rows(
+    arg: &str,
+    a: &PyReadonlyArrayDyn<'_, f64>,
+    w: usize,
+    n: usize,
+    allow_inf: bool,
+) -> PyResult<Vec<Vec<f64>>> {
+    let v = a.as_array();
+    let rows: Vec<Vec<f64>> = match v.ndim() {
+        1 if v.len() == w => vec![v.iter().copied().collect()],
+        2 if v.shape()[1] == w && v.shape()[0] == n => v
+            .outer_iter()
+            .map(|r| r.iter().copied().collect())
+            .collect(),
+        _ => {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: expected ({w},) or ({n}, {w}), got {:?}",
+                v.shape()
+            )))
+        }
+    };
+    for r in &rows {
+        if r.iter()
+            .any(|x| x.is_nan() || (!allow_inf && !x.is_finite()))
+        {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: contains a non-finite value"
+            )));
+        }
+    }
+    Ok(rows)
+}
+
+/// damped_step(pre_points, targets, net, x, lower, upper, eq_a, eq_b, ineq_a, ineq_b, lam) -> dict
+/// The free-mode QP step of one iteration for an explicit damping (exposed for tests).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn damped_step<'py>(
+    py: Python<'py>,
+    pre_points: PyReadonlyArrayDyn<'py, f64>,
+    targets: PyReadonlyArrayDyn<'py, f64>,
+    net: &PyDepthNet,
+    x: PyReadonlyArrayDyn<'py, f64>,
+    lower: PyReadonlyArrayDyn<'py, f64>,
+    upper: PyReadonlyArrayDyn<'py, f64>,
+    eq_a: PyReadonlyArrayDyn<'py, f64>,
+    eq_b: PyReadonlyArrayDyn<'py, f64>,
+    ineq_a: PyReadonlyArrayDyn<'py, f64>,
+    ineq_b: PyReadonlyArrayDyn<'py, f64>,
+    lam: f64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let pts = points("pre_points", &pre_points)?;
+    let tgs = points("targets", &targets)?;
+    let xv = vector::<6>("x", &x)?;
+    let cons = constraints(&lower, &upper, &eq_a, &eq_b, &ineq_a, &ineq_b)?;
+    let n = &net.inner;
+    let step = detached(py, || {
+        let problem = Problem::new(&pts, &tgs, n, &cons)?;
+        planner::damped_step(&problem, &xv, lam)
+    })?;
+    let d = PyDict::new(py);
+    d.set_item("du", step.du.to_vec().into_pyarray(py))?;
+    d.set_item("active", step.active)?;
+    d.set_item("kind", format!("{:?}", step.kind).to_lowercase())?;
+    d.set_item("grad_norm", step.grad_norm)?;
+    Ok(d)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(plan, m)?)?;
+    m.add_function(wrap_pyfunction!(plan_many, m)?)?;
+    m.add_function(wrap_pyfunction!(damped_step, m)?)?;
     Ok(())
 }

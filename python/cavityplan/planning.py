@@ -1,0 +1,325 @@
+"""Laser planning: the configuration X = (p_c, v_c) whose predicted cavity matches a target.
+
+Solves (spec section 4, the paper's "IK" summed over the surface)::
+
+    min_X  F(X) = sum_k |q_k(X; p_k) - q*_k|^2
+    s.t.   A1 X + b1 = 0        (default: p_c,z fixed at the start's z, the paper's A1, b1)
+           A X + b <= 0         (bounds and linear limits on p_c and v_c)
+
+with a projected Gauss-Newton method in the Rust core: each iteration takes J^T J and J^T r
+from one pass over the points, solves the damped Gauss-Newton QP on the step under the linear
+constraints (Clarabel, only when a constraint could become active), and accepts it by a
+trust-region ratio with Levenberg-Marquardt damping. Runs that end on the no-crater plateau
+(|v_c| collapsing, or the crater pushed off the point cloud) are detected and restarted from
+data-driven starts; a plateau is never reported as success.
+
+Units: mm. v_c points into the tissue; in ``mode="free"`` it is a free 3-vector (its norm
+scales the cut, as in the paper), in ``mode="unit"`` it stays a unit vector.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import OptimizeResult
+
+from . import _core
+from ._validate import as_float_array
+from .model import DepthModel
+
+__all__ = ["PlanResult", "default_bounds", "plan", "plan_many"]
+
+#: Half-width (mm) of the default box on p_c,x and p_c,y around the surface centre.
+CENTER_HALF_WIDTH = 2.0
+
+
+class PlanResult(OptimizeResult):
+    """Result of :func:`plan`, in the style of :class:`scipy.optimize.OptimizeResult`.
+
+    Attributes
+    ----------
+    x : ndarray (6,)
+        X = (p_c, v_c). Satisfies every constraint to 1e-10; NaN when the constraints are
+        infeasible (``status == "infeasible"``).
+    center, direction : ndarray (3,)
+        ``x[:3]`` (mm) and ``x[3:]``.
+    success : bool
+        True only when the convergence test holds at a point off the no-crater plateau.
+    status : str
+        ``"converged"``, ``"max_iterations"``, ``"plateau"`` (stalled on the no-crater
+        plateau), ``"stalled"`` (no acceptable step away from a stationary point),
+        ``"infeasible"`` or ``"numerical_failure"``; ``status_code`` is 0..5 in that order.
+    message : str
+    nit : int
+        Iterations over all runs (first run and restarts).
+    nfev : float
+        Evaluations of F with J^T J and J^T r, in full-cloud passes (the coarse stage on a
+        subsample counts its share).
+    cost : float
+        F(x) (mm^2).
+    grad_norm : float
+        Norm of the projected gradient of F at x (the part of 2 J^T r the active constraints
+        do not absorb with non-negative multipliers; in unit mode, in the sphere's tangent).
+    constraint_violation : float
+        max(|A1 x + b1|, max(A x + b, 0)).
+    flat_cost : float
+        sum |p_k - q*_k|^2, the cost of predicting no crater (the plateau level).
+    restarts : int
+        Restarts the recovery used.
+    time_s : float
+        Wall time of the solve in the core (s).
+    """
+
+    @property
+    def center(self) -> np.ndarray:
+        return self["x"][:3]
+
+    @property
+    def direction(self) -> np.ndarray:
+        return self["x"][3:]
+
+
+def _model(model) -> DepthModel:
+    if not isinstance(model, DepthModel):
+        raise TypeError(f"model: expected a cavityplan.DepthModel, got {type(model).__name__}")
+    return model
+
+
+def default_bounds(pre_points) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's box: p_c,x and p_c,y within +-2 mm of the surface centre (the mean of the
+    points' x, y), p_c,z free (the equality holds it), v_c in [-1, 1]^3.
+
+    Returns ``(lower, upper)``, each (6,), with +-inf where there is no bound.
+    """
+    p = np.asarray(pre_points, dtype=np.float64)
+    c = p.reshape(-1, 3)[:, :2].mean(axis=0)
+    lo = np.array([c[0] - CENTER_HALF_WIDTH, c[1] - CENTER_HALF_WIDTH, -np.inf, -1.0, -1.0, -1.0])
+    hi = np.array([c[0] + CENTER_HALF_WIDTH, c[1] + CENTER_HALF_WIDTH, np.inf, 1.0, 1.0, 1.0])
+    return lo, hi
+
+
+def _pair(arg, value, default):
+    if value is None:
+        return default
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        raise ValueError(f"{arg}: expected a (lower, upper) pair of 3-vectors") from None
+    out = []
+    for name, v in ((f"{arg} lower", lo), (f"{arg} upper", hi)):
+        a = np.asarray(v, dtype=np.float64)
+        if a.shape != (3,):
+            raise ValueError(f"{name}: expected (3,), got {a.shape}")
+        if np.isnan(a).any():
+            raise ValueError(f"{name}: contains NaN (use +-inf for no bound)")
+        out.append(a)
+    return out[0], out[1]
+
+
+def _rows(arg, value):
+    if value is None:
+        return np.zeros((0, 6)), np.zeros(0)
+    try:
+        a, b = value
+    except (TypeError, ValueError):
+        raise ValueError(f"{arg}: expected an (A, b) pair with A (k, 6) and b (k,)") from None
+    a = as_float_array(f"{arg} A", np.atleast_2d(np.asarray(a, dtype=np.float64)), ndim=2, shape=(None, 6))
+    b = as_float_array(f"{arg} b", np.atleast_1d(np.asarray(b, dtype=np.float64)), ndim=1, shape=(a.shape[0],))
+    return a, b
+
+
+def _constraints(pre_points, x0z, center_z, center_bounds, direction_bounds, equality, inequalities):
+    """Bounds (6,) or (N,6) and the equality rows with offsets (k,) or (N,k)."""
+    lo_d, hi_d = default_bounds(pre_points)
+    clo, chi = _pair("center_bounds", center_bounds, (lo_d[:3], hi_d[:3]))
+    dlo, dhi = _pair("direction_bounds", direction_bounds, (lo_d[3:], hi_d[3:]))
+    lower = np.concatenate([clo, dlo])
+    upper = np.concatenate([chi, dhi])
+    ea, eb = _rows("equality", equality)
+    ia, ib = _rows("inequalities", inequalities)
+    zrow = np.array([[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]])
+    if isinstance(center_z, str):
+        if center_z != "free":
+            raise ValueError(f'center_z: expected None, a number or "free", got {center_z!r}')
+    elif center_z is None:
+        if equality is None:
+            # The paper's A1 X + b1 = 0 with b1 = alpha = the start's p_c,z.
+            x0z = np.atleast_1d(x0z)
+            eb_rows = np.column_stack([np.broadcast_to(eb, (x0z.size, eb.size)), x0z]) if x0z.size > 1 else np.append(eb, x0z)
+            return lower, upper, np.vstack([ea, zrow]), eb_rows, ia, ib
+    else:
+        z = float(as_float_array("center_z", center_z, ndim=0))
+        return lower, upper, np.vstack([ea, zrow]), np.append(eb, z), ia, ib
+    return lower, upper, ea, eb, ia, ib
+
+
+def plan(
+    pre_points,
+    targets,
+    model,
+    x0,
+    *,
+    center_z=None,
+    center_bounds=None,
+    direction_bounds=None,
+    equality=None,
+    inequalities=None,
+    mode: str = "free",
+    tol: float = 1e-10,
+    gtol: float = 1e-10,
+    max_iter: int = 100,
+    recover: bool = True,
+    max_restarts: int = 6,
+    coarse: bool = True,
+    trace: bool = False,
+) -> PlanResult:
+    """Plans the laser configuration whose predicted cavity matches ``targets``.
+
+    Parameters
+    ----------
+    pre_points : array_like, shape (M, 3)
+        Pre-ablation surface points p_k (mm).
+    targets : array_like, shape (M, 3)
+        Target points q*_k, one per p_k (mm).
+    model : DepthModel
+    x0 : array_like, shape (6,)
+        Start (p_c, v_c). A start outside the constraints is first projected onto them.
+    center_z : None, float or "free"
+        ``None`` (default): p_c,z is fixed at ``x0[2]`` (the paper's A1 = [0 0 -1 0 0 0],
+        b1 = alpha) unless ``equality`` is given, which then replaces it. A number fixes
+        p_c,z there (in addition to ``equality``). ``"free"``: no constraint on p_c,z (the
+        problem is then flat along the beam axis; the damping picks the nearest point).
+    center_bounds, direction_bounds : (lower, upper) pairs of 3-vectors, optional
+        Bounds on p_c (mm) and v_c, +-inf for none. Defaults: p_c,x and p_c,y within +-2 mm
+        of the surface centre (mean x, y of ``pre_points``), p_c,z unbounded; v_c in
+        [-1, 1]^3 (the paper's box; (0, 0, -1) lies on it and costs nothing extra).
+    equality : (A1 (k, 6), b1 (k,)), optional
+        Rows A1 X + b1 = 0. In ``mode="unit"`` they may involve p_c only.
+    inequalities : (A (k, 6), b (k,)), optional
+        Rows A X + b <= 0 on X (general linear limits on p_c and v_c).
+    mode : {"free", "unit"}
+        ``"free"``: v_c is a free 3-vector (the paper). ``"unit"``: v_c stays on the unit
+        sphere (tangent-plane steps retracted by normalisation).
+    tol : float
+        Step tolerance (converged when a step |dX| <= tol (1 + |X|) with a small projected
+        gradient).
+    gtol : float
+        Converged when the projected gradient norm <= gtol (1 + its value at the start).
+    max_iter : int
+        Iteration limit per run (each iteration is one pass over the points).
+    recover : bool
+        Detect the no-crater plateau (and stalls, and suspiciously high final costs) and
+        restart from data-driven starts. With ``recover=False`` a plateau is reported as
+        ``status="plateau"``, never as success.
+    max_restarts : int
+        Restarts the recovery may use.
+    coarse : bool
+        Converge on a subsample first (the target crater plus ~64 background points) when
+        M >= 256, then finish on all points.
+    trace : bool
+        Also return ``iterates`` (n, 6): every accepted point of every run.
+
+    Returns
+    -------
+    PlanResult
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, non-finite input, bad settings (naming the argument). Contradictory
+        constraints are *not* an exception: the result has ``status="infeasible"``.
+    TypeError
+        ``model`` is not a DepthModel.
+    """
+    p = as_float_array("pre_points", pre_points, ndim=2, shape=(None, 3))
+    if p.shape[0] == 0:
+        raise ValueError("pre_points: expected (M, 3) with M >= 1, got (0, 3)")
+    t = as_float_array("targets", targets, ndim=2, shape=(p.shape[0], 3))
+    x = as_float_array("x0", x0, ndim=1, shape=(6,))
+    lower, upper, ea, eb, ia, ib = _constraints(p, x[2], center_z, center_bounds, direction_bounds, equality, inequalities)
+    d = _core.plan(
+        p, t, _model(model)._net, x, lower, upper, ea, eb, ia, ib,
+        mode=mode, tol=float(tol), gtol=float(gtol), max_iter=_count("max_iter", max_iter),
+        recover=bool(recover), max_restarts=_count("max_restarts", max_restarts, 0),
+        coarse=bool(coarse), trace=bool(trace),
+    )  # fmt: skip
+    return PlanResult(d)
+
+
+def _count(arg, v, minimum=1):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < minimum:
+        raise ValueError(f"{arg}: expected an integer >= {minimum}, got {v!r}")
+    return int(v)
+
+
+def plan_many(
+    pre_points,
+    targets,
+    model,
+    x0,
+    *,
+    center_z=None,
+    center_bounds=None,
+    direction_bounds=None,
+    equality=None,
+    inequalities=None,
+    mode: str = "free",
+    tol: float = 1e-10,
+    gtol: float = 1e-10,
+    max_iter: int = 100,
+    recover: bool = True,
+    max_restarts: int = 6,
+    coarse: bool = True,
+) -> list[PlanResult]:
+    """Plans N problems at once, in parallel on all cores with the GIL released.
+
+    Parameters
+    ----------
+    pre_points : array_like, shape (M, 3) or (N, M, 3)
+        Shared surface or one per problem.
+    targets : array_like, shape (M, 3) or (N, M, 3)
+    model : DepthModel
+    x0 : array_like, shape (6,) or (N, 6)
+    center_z, center_bounds, direction_bounds, equality, inequalities, mode, tol, gtol,
+    max_iter, recover, max_restarts, coarse
+        As in :func:`plan`; with ``center_z=None`` each problem fixes p_c,z at its own
+        ``x0[i, 2]``, and the default centre box follows each problem's surface.
+
+    Returns
+    -------
+    list of PlanResult, in problem order.
+
+    Raises
+    ------
+    ValueError
+        As :func:`plan`, and when the batch sizes of the arguments disagree.
+    """
+    p = as_float_array("pre_points", pre_points)
+    if p.ndim not in (2, 3) or p.shape[-1] != 3:
+        raise ValueError(f"pre_points: expected (M, 3) or (N, M, 3), got {p.shape}")
+    t = as_float_array("targets", targets)
+    if t.ndim not in (2, 3) or t.shape[-1] != 3 or t.shape[-2] != p.shape[-2]:
+        raise ValueError(f"targets: expected (M, 3) or (N, M, 3) with M = {p.shape[-2]}, got {t.shape}")
+    x = as_float_array("x0", x0)
+    if x.ndim == 1:
+        x = x[None, :]
+    if x.ndim != 2 or x.shape[1] != 6:
+        raise ValueError(f"x0: expected (6,) or (N, 6), got {x.shape}")
+    n = max(x.shape[0], p.shape[0] if p.ndim == 3 else 1, t.shape[0] if t.ndim == 3 else 1)
+    if x.shape[0] == 1 and n > 1:
+        x = np.repeat(x, n, axis=0)
+    if p.ndim == 3 and center_bounds is None:
+        lows, highs = zip(*(default_bounds(pp) for pp in p))
+        lo_d, hi_d = np.array(lows), np.array(highs)
+    else:
+        lo_d, hi_d = default_bounds(p)
+    lower, upper, ea, eb, ia, ib = _constraints(p[0] if p.ndim == 3 else p, x[:, 2], center_z, center_bounds, direction_bounds, equality, inequalities)
+    if p.ndim == 3 and center_bounds is None:
+        lower = np.column_stack([lo_d[:, :3], np.broadcast_to(lower[3:], (lo_d.shape[0], 3))])
+        upper = np.column_stack([hi_d[:, :3], np.broadcast_to(upper[3:], (hi_d.shape[0], 3))])
+    ds = _core.plan_many(
+        p, t, _model(model)._net, x, lower, upper, ea, eb, ia, ib,
+        mode=mode, tol=float(tol), gtol=float(gtol), max_iter=_count("max_iter", max_iter),
+        recover=bool(recover), max_restarts=_count("max_restarts", max_restarts, 0),
+        coarse=bool(coarse),
+    )  # fmt: skip
+    return [PlanResult(d) for d in ds]

@@ -1,1 +1,0 @@
-//! Projected Gauss-Newton planner (spec sections 4-5).

@@ -1,0 +1,768 @@
+//! The projected Gauss-Newton iteration, the coarse-to-fine schedule and the recovery.
+
+use super::problem::{Constraints, Problem};
+use super::qp::{self, Projection, StepQp};
+use super::result::PlanResult;
+use super::settings::{Mode, Settings};
+use super::state::{config, Chart, State};
+use super::status::Status;
+use crate::error::{CoreError, Result};
+use crate::kinematics::{cost_unchecked, forward, normal_equations_unchecked, MIN_DIRECTION_NORM};
+use nalgebra::{DMatrix, DVector, Vector3};
+use std::time::Instant;
+
+/// Rows whose slack is below this (relative) count as active in the projected gradient.
+const NEAR_ACTIVE: f64 = 1e-9;
+/// Iterates may violate a row by at most this (relative to 1 + |h_i|).
+const FEAS_TOL: f64 = 1e-13;
+/// Damping limit: beyond it the run is stalled.
+const MU_MAX: f64 = 1e16;
+const MU_MIN: f64 = 1e-10;
+/// Coarse stage: used when the cloud has at least this many points ...
+const COARSE_MIN_POINTS: usize = 256;
+/// ... with about this many points off the target crater.
+const COARSE_BACKGROUND: usize = 64;
+
+/// How one local run ended.
+#[derive(Debug, Clone, PartialEq)]
+enum RunEnd {
+    Converged(&'static str),
+    MaxIterations,
+    Stalled(String),
+    Numerical(String),
+}
+
+struct Run {
+    state: State,
+    end: RunEnd,
+    grad_norm: f64,
+}
+
+fn dot6(a: &[f64; 6], x: &[f64; 6]) -> f64 {
+    (0..6).map(|j| a[j] * x[j]).sum()
+}
+
+fn norm6(x: &[f64; 6]) -> f64 {
+    x.iter().map(|v| v * v).sum::<f64>().sqrt()
+}
+
+/// min_{y >= 0} |g + A_N^T y| over the near-active rows N (enumerating their subsets: N is tiny).
+fn projected_gradient(g: &DVector<f64>, a: &DMatrix<f64>, near: &[usize]) -> f64 {
+    if near.is_empty() {
+        return g.norm();
+    }
+    let k = near.len().min(8);
+    let mut best = g.norm();
+    for mask in 1u32..(1u32 << k) {
+        let rows: Vec<usize> = (0..k)
+            .filter(|b| mask & (1 << b) != 0)
+            .map(|b| near[b])
+            .collect();
+        // Least-squares multipliers: min |g + B^T y|, B = A_rows.
+        let b = DMatrix::from_fn(rows.len(), g.len(), |i, j| a[(rows[i], j)]);
+        let bbt = &b * b.transpose();
+        let Some(y) = bbt.lu().solve(&(-(&b * g))) else {
+            continue;
+        };
+        if y.iter().all(|v| *v >= 0.0) {
+            let r = (g + b.transpose() * y).norm();
+            best = best.min(r);
+        }
+    }
+    best
+}
+
+/// The damped step of one iteration in X-space, with how it was found (for tests and runs).
+pub struct Step {
+    pub du: [f64; 6],
+    pub active: Vec<usize>,
+    pub kind: qp::StepKind,
+    /// Projected gradient norm of F at x.
+    pub grad_norm: f64,
+}
+
+/// Computes the damped Gauss-Newton step at `x` for damping `lambda` (absolute).
+fn step_at(
+    chart: &Chart,
+    cons: &Constraints,
+    x: &[f64; 6],
+    ne: &crate::kinematics::NormalEquations,
+    lambda: Option<f64>,
+    mu: f64,
+    qp: &mut StepQp,
+) -> std::result::Result<Step, String> {
+    let r = chart.reduced_basis(x);
+    let nz = r.ncols();
+    let jtj = DMatrix::from_fn(6, 6, |i, j| ne.jtj[(i, j)]);
+    let jtr = DVector::from_fn(6, |i, _| ne.jtr[i]);
+    let h0 = r.transpose() * &jtj * &r;
+    let g = r.transpose() * &jtr;
+    let m = cons.ineq_g.len();
+    let gm = DMatrix::from_fn(m, 6, |i, j| cons.ineq_g[i][j]);
+    let a = &gm * &r;
+    let b = DVector::from_fn(m, |i, _| {
+        (cons.ineq_h[i] - dot6(&cons.ineq_g[i], x)).max(0.0)
+    });
+    let near: Vec<usize> = (0..m)
+        .filter(|&i| b[i] <= NEAR_ACTIVE * (1.0 + cons.ineq_h[i].abs()))
+        .collect();
+    let grad_norm = 2.0 * projected_gradient(&g, &a, &near);
+    let lam = match lambda {
+        Some(l) => l,
+        None => {
+            let dmax = (0..nz).map(|i| h0[(i, i)]).fold(0.0_f64, f64::max);
+            mu * grad_norm + 1e-14 * dmax.max(1e-300)
+        }
+    };
+    let mut h = h0.clone();
+    for i in 0..nz {
+        h[(i, i)] += lam;
+    }
+    let sol = qp.solve(&h, &g, &a, &b)?;
+    let duv = &r * &sol.w;
+    Ok(Step {
+        du: [duv[0], duv[1], duv[2], duv[3], duv[4], duv[5]],
+        active: sol.active,
+        kind: sol.kind,
+        grad_norm,
+    })
+}
+
+/// The damped step for an explicit lambda in free mode (exposed for tests of the QP step).
+pub fn damped_step(problem: &Problem, x: &[f64; 6], lambda: f64) -> Result<Step> {
+    let cons = problem.constraints;
+    if cons.violation(x) > 1e-10 {
+        return Err(CoreError::arg(
+            "x",
+            format!("violates the constraints by {:.3e}", cons.violation(x)),
+        ));
+    }
+    if !(lambda.is_finite() && lambda >= 0.0) {
+        return Err(CoreError::arg(
+            "lam",
+            format!("must be finite and >= 0, got {lambda}"),
+        ));
+    }
+    let chart = Chart::new(Mode::Free, &cons.eq_a);
+    let ne = normal_equations_unchecked(
+        problem.points,
+        problem.targets,
+        &config(x),
+        problem.net,
+        false,
+    );
+    let mut qp = StepQp::new();
+    step_at(&chart, cons, x, &ne, Some(lambda), 0.0, &mut qp).map_err(CoreError::Numerical)
+}
+
+/// Largest t in (0, 1] keeping G (x + t du) <= h (rows already within FEAS_TOL are ignored).
+fn ratio_test(cons: &Constraints, x: &[f64; 6], du: &[f64; 6]) -> f64 {
+    let mut t: f64 = 1.0;
+    for (g, h) in cons.ineq_g.iter().zip(&cons.ineq_h) {
+        let slack = (h - dot6(g, x)).max(0.0);
+        let ad = dot6(g, du);
+        if ad - slack > FEAS_TOL * (1.0 + h.abs()) && ad > 0.0 {
+            t = t.min(slack / ad);
+        }
+    }
+    t
+}
+
+fn feasible(cons: &Constraints, x: &[f64; 6]) -> bool {
+    cons.ineq_g
+        .iter()
+        .zip(&cons.ineq_h)
+        .all(|(g, h)| dot6(g, x) - h <= 10.0 * FEAS_TOL * (1.0 + h.abs()))
+}
+
+/// Hook to observe every iterate (tests check feasibility at each one).
+pub type Observer<'o> = Option<&'o mut dyn FnMut(&[f64; 6])>;
+
+/// One projected Gauss-Newton run on the points given, from a feasible x.
+#[allow(clippy::too_many_arguments)]
+fn local_run(
+    pts: &[[f64; 3]],
+    tgs: &[[f64; 3]],
+    problem: &Problem,
+    chart: &Chart,
+    settings: &Settings,
+    x: [f64; 6],
+    weight: f64,
+    qp: &mut StepQp,
+    observer: &mut Observer,
+    g_ref: &mut f64,
+) -> Run {
+    let net = problem.net;
+    let cons = problem.constraints;
+    let ne = normal_equations_unchecked(pts, tgs, &config(&x), net, false);
+    let mut st = State {
+        x,
+        ne,
+        mu: settings.mu0,
+        nu: 2.0,
+        nit: 0,
+        nfev: weight,
+        last_step: f64::INFINITY,
+    };
+    if !st.ne.cost.is_finite() {
+        return Run {
+            state: st,
+            end: RunEnd::Numerical("non-finite cost at the start".into()),
+            grad_norm: f64::NAN,
+        };
+    }
+    if let Some(f) = observer.as_mut() {
+        f(&st.x);
+    }
+    let mut first = true;
+    let mut grad_norm;
+    loop {
+        let step = match step_at(chart, cons, &st.x, &st.ne, None, st.mu, qp) {
+            Ok(s) => s,
+            Err(msg) => {
+                // A failed step QP: more damping, then give up at the limit.
+                st.mu *= st.nu;
+                st.nu *= 2.0;
+                st.nit += 1;
+                if st.mu > MU_MAX || st.nit >= settings.max_iter {
+                    return Run {
+                        state: st,
+                        end: RunEnd::Numerical(msg),
+                        grad_norm: f64::NAN,
+                    };
+                }
+                continue;
+            }
+        };
+        grad_norm = step.grad_norm;
+        if first {
+            // Gradient scale of the whole plan: the largest start gradient seen, in full-cloud
+            // units (a coarse run sees `weight` of the points).
+            *g_ref = g_ref.max(grad_norm / weight);
+            first = false;
+        }
+        let scale = 1.0 + *g_ref;
+        if grad_norm <= settings.gtol * scale {
+            return Run {
+                state: st,
+                end: RunEnd::Converged("projected gradient below gtol"),
+                grad_norm,
+            };
+        }
+        let xnorm = norm6(&st.x);
+        if st.last_step <= settings.tol * (1.0 + xnorm) && grad_norm <= 1e3 * settings.gtol * scale
+        {
+            return Run {
+                state: st,
+                end: RunEnd::Converged("step below tol"),
+                grad_norm,
+            };
+        }
+        if st.nit >= settings.max_iter {
+            return Run {
+                state: st,
+                end: RunEnd::MaxIterations,
+                grad_norm,
+            };
+        }
+        st.nit += 1;
+        // Feasible trial point: ratio test on the linear rows, then (unit mode) backtracking
+        // until the retracted point satisfies them.
+        let mut t = ratio_test(cons, &st.x, &step.du);
+        let mut xt = chart.retract(&st.x, &step.du, t);
+        let mut tries = 0;
+        while !feasible(cons, &xt) && tries < 40 {
+            t *= 0.5;
+            xt = chart.retract(&st.x, &step.du, t);
+            tries += 1;
+        }
+        let f = st.ne.cost;
+        // Model decrease along the (possibly shortened) step: m(t) = F + 2 t g.du + t^2 du^T J^T J du.
+        let (gw, whw) = model_terms(&st.ne, &step.du);
+        let predicted = -(2.0 * t * gw + t * t * whw);
+        let vnorm = (xt[3] * xt[3] + xt[4] * xt[4] + xt[5] * xt[5]).sqrt();
+        let ok_point = feasible(cons, &xt) && vnorm >= MIN_DIRECTION_NORM;
+        let dx: f64 = (0..6)
+            .map(|i| (xt[i] - st.x[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        if ok_point && predicted <= 4.0 * f64::EPSILON * f.max(1e-300) {
+            // The model promises nothing above rounding: stationary to working precision.
+            let end = if grad_norm <= 1e3 * settings.gtol * scale {
+                RunEnd::Converged("step below tol")
+            } else {
+                RunEnd::Stalled(format!(
+                    "no descent left above rounding, projected gradient {grad_norm:.3e}"
+                ))
+            };
+            return Run {
+                state: st,
+                end,
+                grad_norm,
+            };
+        }
+        let mut accepted = false;
+        if ok_point {
+            let ne_t = normal_equations_unchecked(pts, tgs, &config(&xt), net, false);
+            st.nfev += weight;
+            let rho = (f - ne_t.cost) / predicted;
+            if ne_t.cost.is_finite() && rho > 1e-4 {
+                accepted = true;
+                st.x = xt;
+                st.ne = ne_t;
+                st.last_step = dx;
+                if rho > 0.75 {
+                    st.mu = (st.mu / 3.0).max(MU_MIN);
+                } else if rho < 0.25 {
+                    st.mu *= 2.0;
+                }
+                st.nu = 2.0;
+                if let Some(obs) = observer.as_mut() {
+                    obs(&st.x);
+                }
+            }
+        }
+        if !accepted {
+            st.mu *= st.nu;
+            st.nu *= 2.0;
+            if st.mu > MU_MAX {
+                return Run {
+                    state: st,
+                    end: RunEnd::Stalled(format!(
+                        "no acceptable step at damping limit, projected gradient {grad_norm:.3e}"
+                    )),
+                    grad_norm,
+                };
+            }
+        }
+    }
+}
+
+/// (g.w, w^T H w) of a step du in X-space for the undamped model (du lies in the range of R).
+fn model_terms(ne: &crate::kinematics::NormalEquations, du: &[f64; 6]) -> (f64, f64) {
+    let d = nalgebra::Vector6::from_column_slice(du);
+    (ne.jtr.dot(&d), d.dot(&(ne.jtj * d)))
+}
+
+/// Points and targets of the coarse stage.
+type Subset = (Vec<[f64; 3]>, Vec<[f64; 3]>);
+
+/// The subsample of the coarse stage: every target point displaced by more than 10 % of the
+/// largest displacement, plus an evenly strided share of the others.
+fn coarse_subset(problem: &Problem) -> Option<Subset> {
+    let m = problem.points.len();
+    if m < COARSE_MIN_POINTS {
+        return None;
+    }
+    let disp: Vec<f64> = problem
+        .points
+        .iter()
+        .zip(problem.targets)
+        .map(|(p, q)| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
+        .collect();
+    let dmax = disp.iter().cloned().fold(0.0_f64, f64::max);
+    if dmax <= 0.0 {
+        return None;
+    }
+    let crater = disp.iter().filter(|d| **d > 0.1 * dmax).count();
+    let stride = ((m - crater) / COARSE_BACKGROUND).max(1);
+    let mut pts = Vec::new();
+    let mut tgs = Vec::new();
+    let mut bg = 0usize;
+    for k in 0..m {
+        let keep = if disp[k] > 0.1 * dmax {
+            true
+        } else {
+            bg += 1;
+            bg.is_multiple_of(stride)
+        };
+        if keep {
+            pts.push(problem.points[k]);
+            tgs.push(problem.targets[k]);
+        }
+    }
+    if pts.len() * 2 > m {
+        return None;
+    }
+    Some((pts, tgs))
+}
+
+/// Coarse run on the subsample (if any), then the run on all points.
+#[allow(clippy::too_many_arguments)]
+fn coarse_to_fine(
+    problem: &Problem,
+    chart: &Chart,
+    settings: &Settings,
+    x: [f64; 6],
+    subset: &Option<Subset>,
+    qp: &mut StepQp,
+    observer: &mut Observer,
+    g_ref: &mut f64,
+) -> (Run, usize, f64) {
+    let m = problem.points.len() as f64;
+    let mut nit = 0;
+    let mut nfev = 0.0;
+    let mut start = x;
+    if let (true, Some((ps, ts))) = (settings.coarse, subset.as_ref()) {
+        let c = local_run(
+            ps,
+            ts,
+            problem,
+            chart,
+            settings,
+            x,
+            ps.len() as f64 / m,
+            qp,
+            observer,
+            g_ref,
+        );
+        nit += c.state.nit;
+        nfev += c.state.nfev;
+        if matches!(c.end, RunEnd::Converged(_)) {
+            start = c.state.x;
+        }
+    }
+    let run = local_run(
+        problem.points,
+        problem.targets,
+        problem,
+        chart,
+        settings,
+        start,
+        1.0,
+        qp,
+        observer,
+        g_ref,
+    );
+    nit += run.state.nit;
+    nfev += run.state.nfev;
+    (run, nit, nfev)
+}
+
+/// Is the end point of a run the no-crater plateau?
+fn on_plateau(
+    problem: &Problem,
+    settings: &Settings,
+    x: &[f64; 6],
+    cost: f64,
+    flat: f64,
+    v_start: f64,
+) -> bool {
+    if flat <= 0.0 || cost < settings.suspicious_ratio * flat {
+        return false;
+    }
+    if cost >= settings.plateau_ratio * flat {
+        return true;
+    }
+    let vn = (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]).sqrt();
+    if settings.mode == Mode::Free && vn < settings.collapse_ratio * v_start {
+        return true;
+    }
+    // Depth contrast of the predicted crater against the target's.
+    let Ok(cav) = forward(problem.points, &config(x), problem.net, false) else {
+        return true;
+    };
+    let (dmin, dmax) = cav
+        .depth
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), d| {
+            (a.min(*d), b.max(*d))
+        });
+    let disp: Vec<f64> = problem
+        .points
+        .iter()
+        .zip(problem.targets)
+        .map(|(p, q)| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
+        .collect();
+    let (tmin, tmax) = disp
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), d| {
+            (a.min(*d), b.max(*d))
+        });
+    vn * (dmax - dmin) < 0.05 * (tmax - tmin)
+}
+
+/// Data-driven restarts: centre at the mean of the most displaced target points, direction
+/// along their mean displacement, then that direction tilted by 20 degrees four ways, then the
+/// caller's direction at the data-driven centre.
+fn restart_starts(problem: &Problem, x0: &[f64; 6], mode: Mode, n: usize) -> Vec<[f64; 6]> {
+    let m = problem.points.len();
+    let mut idx: Vec<(f64, usize)> = problem
+        .points
+        .iter()
+        .zip(problem.targets)
+        .enumerate()
+        .map(|(k, (p, q))| {
+            (
+                ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt(),
+                k,
+            )
+        })
+        .collect();
+    idx.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let top = ((m as f64 * 0.15).ceil() as usize).clamp(1, m);
+    let mut c = Vector3::zeros();
+    let mut d = Vector3::zeros();
+    let mut mean_disp = 0.0;
+    for &(n_k, k) in &idx[..top] {
+        let p = problem.points[k];
+        let q = problem.targets[k];
+        c += Vector3::new(p[0], p[1], p[2]);
+        d += Vector3::new(q[0] - p[0], q[1] - p[1], q[2] - p[2]);
+        mean_disp += n_k;
+    }
+    c /= top as f64;
+    mean_disp /= top as f64;
+    let v0 = Vector3::new(x0[3], x0[4], x0[5]);
+    let u = if d.norm() > 1e-12 {
+        d.normalize()
+    } else {
+        v0.normalize()
+    };
+    let scale = match mode {
+        Mode::Unit => 1.0,
+        Mode::Free => {
+            let f0 = problem.net.value(0.0);
+            if f0 > 1e-9 && idx[0].0 > 0.0 {
+                (idx[0].0 / f0).clamp(1e-3, 1e3)
+            } else if mean_disp > 0.0 {
+                v0.norm()
+            } else {
+                1.0
+            }
+        }
+    };
+    let tb = super::state::tangent_basis(&u);
+    let b1 = Vector3::new(tb[(0, 0)], tb[(1, 0)], tb[(2, 0)]);
+    let b2 = Vector3::new(tb[(0, 1)], tb[(1, 1)], tb[(2, 1)]);
+    let tilt = 20f64.to_radians();
+    let mut dirs = vec![u];
+    for e in [b1, -b1, b2, -b2] {
+        dirs.push(u * tilt.cos() + e * tilt.sin());
+    }
+    dirs.push(v0.normalize());
+    dirs.into_iter()
+        .take(n)
+        .map(|w| {
+            let v = w * scale;
+            [c.x, c.y, x0[2], v.x, v.y, v.z]
+        })
+        .collect()
+}
+
+/// Projection onto the feasible set; in unit mode also onto the sphere (alternating).
+fn feasible_start(
+    cons: &Constraints,
+    x0: &[f64; 6],
+    mode: Mode,
+) -> std::result::Result<[f64; 6], String> {
+    let mut x = *x0;
+    for _ in 0..20 {
+        match qp::project(&x, &cons.eq_a, &cons.eq_e, &cons.ineq_g, &cons.ineq_h) {
+            Projection::Infeasible(msg) => return Err(msg),
+            Projection::Feasible(p) => x = p,
+        }
+        if mode == Mode::Free {
+            return Ok(x);
+        }
+        let n = (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]).sqrt();
+        if n < MIN_DIRECTION_NORM {
+            return Err("unit mode: the direction constraints only admit v_c near 0".into());
+        }
+        for v in &mut x[3..] {
+            *v /= n;
+        }
+        if cons.violation(&x) <= 1e-12 {
+            return Ok(x);
+        }
+    }
+    Err("unit mode: found no unit direction satisfying the direction constraints".into())
+}
+
+/// Plans X for one problem from `x0`. Bad input is an `Err` (`InvalidArgument`); every way a
+/// run ends, infeasible constraints included, is a [`PlanResult`] status.
+pub fn plan(problem: &Problem, x0: &[f64; 6], settings: &Settings) -> Result<PlanResult> {
+    plan_observed(problem, x0, settings, None)
+}
+
+/// As [`plan`], calling `observer` at every iterate (accepted point) of every run.
+pub fn plan_observed(
+    problem: &Problem,
+    x0: &[f64; 6],
+    settings: &Settings,
+    mut observer: Observer,
+) -> Result<PlanResult> {
+    let t0 = Instant::now();
+    settings.validate()?;
+    crate::error::check_finite("x0", x0)?;
+    let cons = problem.constraints;
+    if settings.mode == Mode::Unit && cons.eq_touches_direction() {
+        return Err(CoreError::arg(
+            "equality",
+            "in mode \"unit\" equality rows may involve p_c only (v_c lives on the unit sphere)",
+        ));
+    }
+    // In unit mode a row on v_c alone with |a| <= h holds on the whole sphere: drop it, so that
+    // the paper's box [-1, 1]^3 does not cut tangent steps near the poles.
+    let unit_cons;
+    let problem_u;
+    let problem = if settings.mode == Mode::Unit {
+        unit_cons = cons.without_sphere_redundant();
+        problem_u = Problem {
+            constraints: &unit_cons,
+            ..*problem
+        };
+        &problem_u
+    } else {
+        problem
+    };
+    let flat = problem.flat_cost();
+    let infeasible = |msg: String| PlanResult {
+        x: [f64::NAN; 6],
+        status: Status::Infeasible,
+        success: false,
+        message: msg,
+        nit: 0,
+        nfev: 0.0,
+        cost: f64::NAN,
+        grad_norm: f64::NAN,
+        constraint_violation: f64::NAN,
+        flat_cost: flat,
+        restarts: 0,
+        time_s: t0.elapsed().as_secs_f64(),
+    };
+    if let Some(msg) = cons.contradiction() {
+        return Ok(infeasible(msg));
+    }
+    let start = match feasible_start(cons, x0, settings.mode) {
+        Ok(x) => x,
+        Err(msg) => return Ok(infeasible(msg)),
+    };
+    let chart = Chart::new(settings.mode, &cons.eq_a);
+    let subset = coarse_subset(problem);
+    let mut qp = StepQp::new();
+    let mut nit = 0;
+    let mut nfev = 0.0;
+    let mut g_ref = 0.0_f64;
+
+    let judge = |run: &Run, v_start: f64| -> (bool, bool) {
+        let converged = matches!(run.end, RunEnd::Converged(_));
+        let plateau = on_plateau(
+            problem,
+            settings,
+            &run.state.x,
+            run.state.ne.cost,
+            flat,
+            v_start,
+        );
+        (converged, plateau)
+    };
+    let vnorm = |x: &[f64; 6]| (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]).sqrt();
+
+    let (run, i, f) = coarse_to_fine(
+        problem,
+        &chart,
+        settings,
+        start,
+        &subset,
+        &mut qp,
+        &mut observer,
+        &mut g_ref,
+    );
+    nit += i;
+    nfev += f;
+    let (conv, plat) = judge(&run, vnorm(&start));
+    let mut best = (run, conv, plat);
+    let good = |b: &(Run, bool, bool)| {
+        b.1 && !b.2 && (flat <= 0.0 || b.0.state.ne.cost < settings.suspicious_ratio * flat)
+    };
+    let mut restarts = 0;
+    if settings.recover && !good(&best) {
+        for s in restart_starts(problem, &start, settings.mode, settings.max_restarts) {
+            let Ok(xs) = feasible_start(cons, &s, settings.mode) else {
+                continue;
+            };
+            restarts += 1;
+            let (run, i, f) = coarse_to_fine(
+                problem,
+                &chart,
+                settings,
+                xs,
+                &subset,
+                &mut qp,
+                &mut observer,
+                &mut g_ref,
+            );
+            nit += i;
+            nfev += f;
+            let (conv, plat) = judge(&run, vnorm(&xs));
+            let cand = (run, conv, plat);
+            // Prefer a converged run off the plateau, then the lower cost.
+            let rank = |b: &(Run, bool, bool)| (!b.1 || b.2, b.0.state.ne.cost);
+            let (rc, rb) = (rank(&cand), rank(&best));
+            if (!rc.0 && rb.0) || (rc.0 == rb.0 && rc.1 < rb.1) {
+                best = cand;
+            }
+            if good(&best) {
+                break;
+            }
+        }
+    }
+    let (run, conv, plat) = best;
+    let x = run.state.x;
+    let (status, message) = if plat {
+        (
+            Status::Plateau,
+            format!(
+                "stalled on the no-crater plateau: cost {:.6e} against the flat-prediction cost {:.6e}, |v_c| = {:.3e}{}",
+                run.state.ne.cost,
+                flat,
+                vnorm(&x),
+                if settings.recover { " (recovery found nothing better)" } else { " (recovery off)" }
+            ),
+        )
+    } else {
+        match run.end {
+            RunEnd::Converged(why) => (Status::Converged, format!("converged: {why}")),
+            RunEnd::MaxIterations => (
+                Status::MaxIterations,
+                format!(
+                    "iteration limit {} reached, projected gradient {:.3e}",
+                    settings.max_iter, run.grad_norm
+                ),
+            ),
+            RunEnd::Stalled(m) => (Status::Stalled, format!("stalled: {m}")),
+            RunEnd::Numerical(m) => (Status::NumericalFailure, format!("numerical failure: {m}")),
+        }
+    };
+    let _ = conv;
+    Ok(PlanResult {
+        x,
+        success: status == Status::Converged,
+        status,
+        message,
+        nit,
+        nfev,
+        cost: run.state.ne.cost,
+        grad_norm: run.grad_norm,
+        constraint_violation: cons.violation(&x),
+        flat_cost: flat,
+        restarts,
+        time_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// F at x on all points (for callers that want the cost of a start).
+pub fn cost_at(problem: &Problem, x: &[f64; 6]) -> f64 {
+    cost_unchecked(
+        problem.points,
+        problem.targets,
+        &config(x),
+        problem.net,
+        false,
+    )
+}
