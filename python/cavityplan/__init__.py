@@ -6,6 +6,8 @@ z points up, out of the tissue; the incident vector points into it.
 """
 
 from . import _core
+from .dataset import CavityDataset, ProcessedCavity, process_cavity
+from .fitting import LMSettings, fit_depth_model
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
 from .planning import PlanResult, plan, plan_many
@@ -13,13 +15,18 @@ from .planning import PlanResult, plan, plan_many
 __version__ = _core.__version__
 
 __all__ = [
-    "LEVER",
+    "CavityDataset",
     "DepthModel",
+    "LEVER",
+    "LMSettings",
     "PlanResult",
     "PredictedCavity",
+    "ProcessedCavity",
     "cavity_jacobian",
+    "fit_depth_model",
     "normal_equations",
     "plan",
     "plan_many",
     "predict_cavity",
+    "process_cavity",
 ]
