@@ -1,8 +1,9 @@
 """Tests of the projected Gauss-Newton planner (issue 4's Must-show list)."""
 
-import cavityplan
 import numpy as np
 import pytest
+
+import cavityplan
 from cavityplan import DepthModel, cavity_jacobian, plan, plan_many, predict_cavity
 from cavityplan.experiments import table2 as t2
 from cavityplan.planning import default_bounds
