@@ -11,22 +11,40 @@ from .fitting import LMSettings, fit_depth_model
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
 from .planning import PlanResult, plan, plan_many
+from .volume import (
+    GridDepth,
+    LaserPlane,
+    RadialDepth,
+    VolumeMetrics,
+    depth_of_cut,
+    laser_plane,
+    measured_depth_field,
+    volume_metrics,
+)
 
 __version__ = _core.__version__
 
 __all__ = [
+    "cavity_jacobian",
     "CavityDataset",
+    "depth_of_cut",
     "DepthModel",
+    "fit_depth_model",
+    "GridDepth",
+    "laser_plane",
+    "LaserPlane",
     "LEVER",
     "LMSettings",
-    "PlanResult",
-    "PredictedCavity",
-    "ProcessedCavity",
-    "cavity_jacobian",
-    "fit_depth_model",
+    "measured_depth_field",
     "normal_equations",
     "plan",
     "plan_many",
+    "PlanResult",
     "predict_cavity",
+    "PredictedCavity",
     "process_cavity",
+    "ProcessedCavity",
+    "RadialDepth",
+    "volume_metrics",
+    "VolumeMetrics",
 ]
