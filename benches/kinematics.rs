@@ -41,11 +41,46 @@ fn bench(c: &mut Criterion) {
             if m >= 100_000 {
                 g.sample_size(10);
             }
+            let (mut q, mut d, mut s, mut jac) = (
+                vec![0.0; 3 * m],
+                vec![0.0; m],
+                vec![0.0; m],
+                vec![0.0; 18 * m],
+            );
             g.bench_with_input(BenchmarkId::new("forward", m), &pts, |b, p| {
-                b.iter(|| kinematics::forward(black_box(p), &cfg, &n, parallel).expect("fk"))
+                b.iter(|| {
+                    kinematics::forward_into(
+                        black_box(p),
+                        &cfg,
+                        &n,
+                        parallel,
+                        &mut q,
+                        &mut d,
+                        &mut s,
+                    )
+                    .expect("fk")
+                })
             });
             g.bench_with_input(BenchmarkId::new("jacobian", m), &pts, |b, p| {
-                b.iter(|| kinematics::jacobian(black_box(p), &cfg, &n, parallel).expect("jac"))
+                b.iter(|| {
+                    kinematics::jacobian_into(black_box(p), &cfg, &n, parallel, &mut jac)
+                        .expect("jac")
+                })
+            });
+            g.bench_with_input(BenchmarkId::new("forward_jacobian", m), &pts, |b, p| {
+                b.iter(|| {
+                    kinematics::forward_jacobian_into(
+                        black_box(p),
+                        &cfg,
+                        &n,
+                        parallel,
+                        &mut q,
+                        &mut d,
+                        &mut s,
+                        &mut jac,
+                    )
+                    .expect("fk+jac")
+                })
             });
             g.bench_with_input(BenchmarkId::new("normal_equations", m), &pts, |b, p| {
                 b.iter(|| {
