@@ -10,6 +10,7 @@ from .dataset import CavityDataset, ProcessedCavity, process_cavity
 from .fitting import LMSettings, fit_depth_model
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel
+from .planning import PlanResult, plan, plan_many
 from .volume import (
     GridDepth,
     LaserPlane,
@@ -24,10 +25,10 @@ from .volume import (
 __version__ = _core.__version__
 
 __all__ = [
-    "CavityDataset",
-    "DepthModel",
     "cavity_jacobian",
+    "CavityDataset",
     "depth_of_cut",
+    "DepthModel",
     "fit_depth_model",
     "GridDepth",
     "laser_plane",
@@ -36,6 +37,9 @@ __all__ = [
     "LMSettings",
     "measured_depth_field",
     "normal_equations",
+    "plan",
+    "plan_many",
+    "PlanResult",
     "predict_cavity",
     "PredictedCavity",
     "process_cavity",
