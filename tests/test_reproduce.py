@@ -3,6 +3,7 @@
 import json
 
 import pytest
+
 from cavityplan.cli import main
 from cavityplan.experiments.reproduce import MARKER, reproduce
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from cavityplan import DepthModel, predict_cavity
 from cavityplan.dataset import CavityDataset, process_cavity
 from cavityplan.experiments.table1 import (
