@@ -2,7 +2,9 @@
 
 Run:  python benches/bench_simulate.py [--skip-full] [--workers N] [--keep DIR]
 
-Prints wall time, per-cavity time, pixels per second and the bytes written, plus the
+Prints wall time, per-cavity time, pixels per second, the bytes written and the CPU
+seconds used (the machine is shared, so wall time depends on the load; CPU / workers
+is what the run takes on free cores), plus the
 per-model depth / diameter ranges of the run. The issue's targets: the quick set in a
 few seconds, the full set in under 2 minutes on 2 cores.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -24,9 +27,16 @@ def _bytes(folder: Path) -> int:
 
 
 def run(label: str, out: Path, quick: bool, workers: int) -> None:
+    def cpu() -> float:
+        me = resource.getrusage(resource.RUSAGE_SELF)
+        ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime
+
+    c0 = cpu()
     t0 = time.perf_counter()
     simulate_dataset(out, quick=quick, progress=False, workers=workers)
     wall = time.perf_counter() - t0
+    cpu_s = cpu() - c0
     run_ = simulate_dataset.last_run
     n = run_["cavities"]
     s = QUICK_SETTINGS if quick else ScanSettings()
@@ -35,7 +45,8 @@ def run(label: str, out: Path, quick: bool, workers: int) -> None:
     print(
         f"{label}: {n} cavities, {s.n_bscans} B-scans of {s.rows}x{s.cols} each, workers={workers}: "
         f"wall {wall:.2f} s, {wall / n:.3f} s/cavity wall, {sum(per) / n:.3f} s/cavity in a worker, "
-        f"{px / wall / 1e6:.1f} Mpx/s, {_bytes(out) / 1e6:.0f} MB written"
+        f"{px / wall / 1e6:.1f} Mpx/s, {_bytes(out) / 1e6:.0f} MB written; CPU {cpu_s:.1f} s "
+        f"({cpu_s / n:.2f} s/cavity; wall on {workers} free cores would be ~{cpu_s / workers:.1f} s)"
     )
     for name, e in model_summary(run_["results"]).items():
         print(

@@ -507,3 +507,14 @@ def test_attenuation_below_the_surface_is_compressed_by_the_index(quick):
         expect = -10 * np.log10(np.e) * 2 * mu * meta.axial_spacing_mm / meta.refractive_index
         assert slope == pytest.approx(expect, rel=0.12), (slope, expect)
         assert abs(slope - expect * meta.refractive_index) > 0.5 * abs(expect) * (meta.refractive_index - 1)
+
+
+def test_every_model_fits_the_scan_window_on_curved_surfaces():
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.4)
+    kinds = set()
+    for name in MODELS:
+        for i in range(1, 7):
+            sim = simulate_cavity(name, i, seed=1, surface="curved", settings=s)
+            kinds.add(sim.truth.pre_surface.description["shape"])
+            assert DEPTH_RANGE_MM[0] - 0.05 <= sim.info["max_depth_mm"] <= DEPTH_RANGE_MM[1]
+    assert kinds == {"dome", "bowl", "cylinder", "wave"}

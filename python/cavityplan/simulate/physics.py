@@ -89,8 +89,8 @@ class Laser:
 
     power_W: float = 10.0
     #: Shot-to-shot relative RMS of the delivered energy (Synrad specifies +/-5-7 %
-    #: power stability; shutter timing adds a little). 3 % RMS.
-    energy_rms: float = 0.03
+    #: power stability; shutter timing adds a little). 5 % RMS.
+    energy_rms: float = 0.05
     #: Fraction of the delivered energy that ends up ablating (the rest: plume
     #: absorption/shielding, Fresnel loss, heat conducted away below threshold).
     #: Calibration (no published value for this set-up).

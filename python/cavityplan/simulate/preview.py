@@ -41,7 +41,7 @@ def write_previews(folder, models, results: dict) -> list[Path]:
         n = len(items)
         ncol = min(3, n)
         nrow = (n + ncol - 1) // ncol
-        fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.2 * nrow), squeeze=False)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.2 * nrow), squeeze=False, layout="constrained")
         for ax, (i, info) in zip(axes.ravel(), items):
             img = info["bscan"].astype(np.float32)
             full = 65535.0 if info["bscan"].dtype == np.uint16 else 255.0
@@ -55,13 +55,12 @@ def write_previews(folder, models, results: dict) -> list[Path]:
         for ax in axes.ravel()[n:]:
             ax.axis("off")
         fig.suptitle(f"{name}: central B-scans (16-bit, log-compressed)", fontsize=10)
-        fig.tight_layout()
         p = folder / f"{name}-bscans.png"
         fig.savefig(p, dpi=110)
         plt.close(fig)
         written.append(p)
 
-        fig, axes = plt.subplots(nrow, ncol, figsize=(3.8 * ncol, 3.4 * nrow), squeeze=False)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(3.8 * ncol, 3.4 * nrow), squeeze=False, layout="constrained")
         vmax = max(float(info["depth_map"].max()) for _, info in items)
         for ax, (i, info) in zip(axes.ravel(), items):
             x0, x1, y0, y1 = info["extent"]

@@ -181,27 +181,28 @@ CURVED_KINDS = ("dome", "bowl", "cylinder", "wave")
 def curved_surface(rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray, kind: str | None = None) -> HeightMapSurface:
     """A smooth curved surface (the paper's future work) sampled on the scan's image grid.
 
-    ``kind`` (random when None): ``dome`` (sphere, R 8-15 mm, convex), ``bowl``
-    (sphere, R 10-20 mm, concave), ``cylinder`` (R 6-12 mm, random axis), ``wave``
-    (sinusoid, amplitude 20-50 um, wavelength 2.5-4 mm); each plus a tilt of up to 2
-    degrees. z = 0 at the origin (where the cavity is aimed).
+    ``kind`` (random when None): ``dome`` (sphere, R 10-20 mm, convex), ``bowl``
+    (sphere, R 12-25 mm, concave), ``cylinder`` (R 8-16 mm, random axis), ``wave``
+    (sinusoid, amplitude 20-50 um, wavelength 2.5-4 mm); apex / axis within 0.6 mm of
+    the origin; each plus a tilt of up to 2 degrees. z = 0 at the origin (where the
+    cavity is aimed). Relief over a 3.2 mm field stays under ~0.3 mm (the OCT window).
     """
     if kind is None:
         kind = CURVED_KINDS[int(rng.integers(len(CURVED_KINDS)))]
     if kind not in CURVED_KINDS:
         raise ValueError(f"surface kind: expected one of {CURVED_KINDS}, got {kind!r}")
     X, Y = np.meshgrid(xs, ys)
-    ax, ay = rng.uniform(-1.5, 1.5, 2)
+    ax, ay = rng.uniform(-0.6, 0.6, 2)
     desc: dict = {"shape": kind}
     if kind in ("dome", "bowl"):
-        R = rng.uniform(8.0, 15.0) if kind == "dome" else rng.uniform(10.0, 20.0)
+        R = rng.uniform(10.0, 20.0) if kind == "dome" else rng.uniform(12.0, 25.0)
         sign = 1.0 if kind == "dome" else -1.0
         r2 = (X - ax) ** 2 + (Y - ay) ** 2
         Z = sign * (np.sqrt(R * R - r2) - R)
         Z -= sign * (math.sqrt(R * R - ax * ax - ay * ay) - R)
         desc.update(radius_mm=float(R), apex_mm=[float(ax), float(ay)])
     elif kind == "cylinder":
-        R = rng.uniform(6.0, 12.0)
+        R = rng.uniform(8.0, 16.0)
         phi = rng.uniform(0.0, math.pi)
         u = -(X - ax) * math.sin(phi) + (Y - ay) * math.cos(phi)
         u0 = -(0 - ax) * math.sin(phi) + (0 - ay) * math.cos(phi)
