@@ -518,3 +518,67 @@ def test_every_model_fits_the_scan_window_on_curved_surfaces():
             kinds.add(sim.truth.pre_surface.description["shape"])
             assert DEPTH_RANGE_MM[0] - 0.05 <= sim.info["max_depth_mm"] <= DEPTH_RANGE_MM[1]
     assert kinds == {"dome", "bowl", "cylinder", "wave"}
+
+
+# ----------------------------------------------------------------------------- image formation
+
+
+def _render(slope, *, rows=256, surface_row=60.0, ablated=False, seed=0, **kw):
+    from cavityplan.simulate.render import OctSettings, render_bscan
+
+    cols = 400
+    o = kw.pop("oct", OctSettings())
+    img, sat = render_bscan(
+        np.random.default_rng(seed),
+        np.full(cols, surface_row),
+        np.full(cols, slope),
+        np.full(cols, ablated),
+        rows=rows,
+        axial_spacing_mm=0.0035,
+        lateral_spacing_mm=0.01,
+        refractive_index=1.35,
+        attenuation_per_mm=4.7,
+        oct=o,
+        **kw,
+    )
+    db = img.astype(np.float64) / 65535 * (o.display_hi_db - o.display_lo_db) + o.display_lo_db
+    return db, sat, o
+
+
+def test_image_formation_air_surface_bulk_and_walls():
+    flat, _, o = _render(0.0)
+    # Dark air above the surface: only the noise floor (exponential intensity of mean 1 = 0 dB),
+    # displayed clipped at display_lo_db.
+    x = np.random.default_rng(5).exponential(1.0, 1_000_000)
+    expect = np.mean(np.maximum(10 * np.log10(x), o.display_lo_db))
+    assert np.mean(flat[:50]) == pytest.approx(expect, abs=0.1)
+    # Bright surface, well above the bulk just below it, itself well above the noise.
+    surf = np.mean(flat[59:62].max(axis=0))
+    bulk = np.mean(flat[70:80])
+    assert surf > bulk + 12 and bulk > np.mean(flat[:50]) + 20
+    # The surface response weakens as the wall steepens (specular lobe + axial smear).
+    peaks = [np.mean(_render(np.tan(np.radians(a)))[0][50:72].max(axis=0)) for a in (0, 10, 20, 40, 60)]
+    assert all(a > b for a, b in zip(peaks, peaks[1:])), peaks
+    assert peaks[0] - peaks[-1] > 12
+    # Fully developed speckle in the bulk: intensity contrast std/mean ~ 1 (exponential).
+    lin = 10 ** (flat[75:80] / 10)
+    c = np.std(lin, axis=1) / np.mean(lin, axis=1)
+    assert np.all((0.8 < c) & (c < 1.2)), c
+
+
+def test_image_formation_rolloff_and_artefacts():
+    from cavityplan.simulate.render import OctSettings
+
+    # Same tissue, surface deeper in the window: the bulk just below is dimmer by the roll-off.
+    o = OctSettings()
+    a, _, _ = _render(0.0, rows=512, surface_row=60.0)
+    b, _, _ = _render(0.0, rows=512, surface_row=400.0)
+    za, zb = (60 * 0.0035 + o.zero_delay_mm) / o.rolloff_6db_mm, (400 * 0.0035 + o.zero_delay_mm) / o.rolloff_6db_mm
+    expect = 10 * np.log10(np.e) * np.log(4.0) * (zb**2 - za**2)
+    got = np.mean(a[70:80]) - np.mean(b[410:420])
+    assert got == pytest.approx(expect, abs=0.5)
+    # A reference line at its row, across all columns; a saturated column group from top to bottom.
+    img, sat, _ = _render(0.0, reference_row=30.0, saturate=True)
+    assert np.all(img[30] > np.mean(img[:25]) + 25)
+    assert 1 <= len(sat) <= 3
+    assert np.all(img[:, sat][:50] > 40)
