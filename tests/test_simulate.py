@@ -582,3 +582,20 @@ def test_image_formation_rolloff_and_artefacts():
     assert np.all(img[30] > np.mean(img[:25]) + 25)
     assert 1 <= len(sat) <= 3
     assert np.all(img[:, sat][:50] > 40)
+
+
+def test_no_hidden_air_pockets_so_one_interface_per_column_is_exact():
+    """Along every column the removed region is one interval from the top: no overhang hides a
+    second air-tissue interface (the renderer draws one interface per A-scan)."""
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.2)
+    for name in ("agar-0.5-high", "agar-2.5-high", "agar-1.5-low"):
+        for i in (1, 6):
+            for surface in ("plane", "curved"):
+                t = simulate_cavity(name, i, settings=s, surface=surface).truth
+                v = t.incident_vector
+                X, Y = np.meshgrid(t.grid_x[::2], t.grid_y[::4])
+                X, Y = X.ravel(), Y.ravel()
+                ts = np.arange(0.0, t.depth_map.max() + 0.01, 0.002)
+                pos = np.stack([t.depth_at(X - tk * v[0], Y - tk * v[1]) - tk > 0 for tk in ts])
+                rises = np.sum(~pos[:-1] & pos[1:], axis=0)
+                assert np.all(rises == 0), (name, i, surface, int(np.sum(rises > 0)))
