@@ -599,3 +599,13 @@ def test_no_hidden_air_pockets_so_one_interface_per_column_is_exact():
                 pos = np.stack([t.depth_at(X - tk * v[0], Y - tk * v[1]) - tk > 0 for tk in ts])
                 rises = np.sum(~pos[:-1] & pos[1:], axis=0)
                 assert np.all(rises == 0), (name, i, surface, int(np.sum(rises > 0)))
+
+
+def test_failed_run_leaves_nothing_half_written(tmp_path):
+    # 170 rows x 7 um hold the shallow model's cavities but not the deep one's.
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.4, rows=170)
+    out = tmp_path / "ds"
+    for workers in (1, 2):
+        with pytest.raises(ValueError, match="ScanSettings.rows"):
+            simulate_dataset(out, models=["agar-2.5-low", "agar-0.5-high"], settings=s, workers=workers, progress=False)
+        assert out.is_dir() and not any(out.iterdir())

@@ -498,6 +498,9 @@ def simulate_dataset(
         Unknown model names, a negative seed, an unknown surface, impossible settings.
     FileExistsError
         ``out`` exists and is not empty (and is not a simulated dataset to overwrite).
+
+    A run that fails part-way (e.g. settings too small for one model's cavities) removes
+    the model folders it wrote and writes no ``dataset.json``.
     """
     seed = _check_seed(seed)
     if surface not in _SURFACES:
@@ -541,6 +544,12 @@ def simulate_dataset(
                 for info in pool.imap_unordered(_task, tasks):
                     results[(info["model"], info["index"])] = info
                     bar.update(1)
+    except BaseException:
+        # Leave no half-written dataset behind: remove the model folders this run created.
+        for name in names:
+            if (out / name).is_dir():
+                shutil.rmtree(out / name, ignore_errors=True)
+        raise
     finally:
         bar.close()
     wall = time.perf_counter() - t0
