@@ -609,3 +609,30 @@ def test_failed_run_leaves_nothing_half_written(tmp_path):
         with pytest.raises(ValueError, match="ScanSettings.rows"):
             simulate_dataset(out, models=["agar-2.5-low", "agar-0.5-high"], settings=s, workers=workers, progress=False)
         assert out.is_dir() and not any(out.iterdir())
+
+
+def test_cavities_are_not_the_fitted_model_family():
+    """An SLP fitted to the true (s, d) of cavities 1, 3, 5 leaves a real error on 2, 4, 6:
+    the simulator is not a tansig of s (and not radially symmetric), yet the error is of
+    the paper's order (tens of um), so the data-driven method is tested, not flattered."""
+    from cavityplan.fitting import fit_depth_model
+
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.4)
+    rng = np.random.default_rng(0)
+    ts, td, test = [], [], []
+    for i in range(1, 7):
+        t = simulate_cavity("agar-0.5-mid", i, settings=s).truth
+        w = t.pre_points() - t.center
+        v = t.incident_vector
+        sd = np.linalg.norm(w - np.outer(w @ v, v), axis=1)
+        d = t.depth_map.ravel()
+        keep = sd < 1.0
+        if i % 2:
+            k = rng.choice(np.count_nonzero(keep), 660, replace=False)
+            ts.append(sd[keep][k])
+            td.append(d[keep][k])
+        else:
+            test.append((sd[keep], d[keep]))
+    m = fit_depth_model(np.concatenate(ts), np.concatenate(td), 1, seed=0)
+    rmse = np.sqrt(np.mean(np.concatenate([m(a) - b for a, b in test]) ** 2))
+    assert 0.008 < rmse < 0.08, rmse
