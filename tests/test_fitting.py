@@ -225,3 +225,23 @@ def test_lm_settings_are_validated():
         LMSettings(mu_inc=0.5)
     with pytest.raises(ValueError, match=r"LMSettings.epochs"):
         LMSettings(epochs=0)
+
+
+def test_robust_fit_drops_a_failed_cavity_that_pulls_the_plain_fit(rng):
+    true = DepthModel([3.0], [1.0], [-1.0], 0.0, [0.0, 1.0], [0.0, 0.5])
+    s = rng.uniform(0.0, 1.0, 1980)
+    d = true(s) + rng.normal(0.0, 0.01, s.size)
+    groups = np.repeat([1, 3, 5], 660)
+    lost = (groups == 5) & (s < 0.8)
+    d[lost] = 0.15 + rng.normal(0.0, 0.005, lost.sum())  # a reconstruction that lost the floor
+    grid = np.linspace(0.0, 1.0, 101)
+    plain = DepthModel.fit(s, d, 1, groups=groups)
+    robust = DepthModel.fit(s, d, 1, groups=groups, robust=True)
+    err_plain = np.max(np.abs(plain(grid) - true(grid)))
+    err_robust = np.max(np.abs(robust(grid) - true(grid)))
+    assert err_plain > 0.05 and err_robust < 0.02
+    info = robust.fit_info_["robust"]
+    assert info["dropped"] >= int(((groups == 5) & (s < 0.5)).sum()) and info["rounds"]
+    assert "robust" not in plain.fit_info_
+    with pytest.raises(ValueError, match="trim_k"):
+        DepthModel.fit(s, d, 1, robust=True, trim_k=0)

@@ -280,6 +280,9 @@ def fit_depth_model(
     epochs: int = 1000,
     groups=None,
     settings: LMSettings | None = None,
+    robust: bool = False,
+    trim_k: float = 3.0,
+    max_rounds: int = 3,
 ):
     """Fits a :class:`~cavityplan.DepthModel` to (s, d) tuples; see the module docstring.
 
@@ -302,13 +305,24 @@ def fit_depth_model(
         Cavity index of each tuple; when given at least two distinct cavities are required.
     settings : LMSettings, optional
         Further Levenberg-Marquardt settings.
+    robust : bool
+        Not in the paper (off by default): after the fit, drop the tuples whose
+        residual is more than ``trim_k`` robust sigmas (1.4826 MAD) from the median
+        residual and fit again on the rest (new split, new mapminmax), up to
+        ``max_rounds`` times or until nothing more is dropped. Guards against a
+        training cavity whose reconstruction failed (a band of wrong depths).
+    trim_k : float
+        Trimming threshold in robust sigmas (> 0).
+    max_rounds : int
+        Maximum number of refits.
 
     Returns
     -------
     DepthModel
         With ``fit_info_`` holding: hidden, seed, n_train, n_val, the chosen
         restart, its training/validation MSE curves (mm^2, per epoch),
-        best (stopping) epoch, stop reason, and a summary of every restart.
+        best (stopping) epoch, stop reason, and a summary of every restart;
+        with ``robust``, also ``robust`` (rounds, tuples kept and dropped).
 
     Raises
     ------
@@ -317,7 +331,6 @@ def fit_depth_model(
         2 (3H + 1)), s or d without spread, fewer than two cavities in
         ``groups``, or bad settings.
     """
-    from .model import DepthModel
 
     s = as_float_array("s", s, ndim=1)
     d = as_float_array("d", d, ndim=1)
@@ -341,6 +354,34 @@ def fit_depth_model(
             raise ValueError(
                 f"groups: training data must come from at least two cavities, got {distinct.size} ({distinct.tolist()})"
             )
+    if not (np.isfinite(trim_k) and trim_k > 0):
+        raise ValueError(f"trim_k: expected a value > 0, got {trim_k!r}")
+    if not isinstance(max_rounds, (int, np.integer)) or max_rounds < 1:
+        raise ValueError(f"max_rounds: expected an integer >= 1, got {max_rounds!r}")
+    kw = dict(hidden=hidden, seed=seed, restarts=restarts, val_fraction=val_fraction, max_fail=max_fail, epochs=epochs, settings=settings)
+    model = _fit_once(s, d, **kw)
+    if not robust:
+        return model
+    keep = np.ones(s.shape[0], bool)
+    rounds = []
+    for _ in range(max_rounds):
+        r = model(s) - d
+        med = np.median(r[keep])
+        sigma = 1.4826 * np.median(np.abs(r[keep] - med))
+        new = np.abs(r - med) <= trim_k * max(sigma, 1e-12)
+        if np.array_equal(new, keep) or new.sum() < 2 * n_params(hidden):
+            break
+        keep = new
+        model = _fit_once(s[keep], d[keep], **kw)
+        rounds.append({"kept": int(keep.sum()), "dropped": int((~keep).sum()), "sigma_mm": float(sigma)})
+    model.fit_info_["robust"] = {"trim_k": float(trim_k), "rounds": rounds, "kept": int(keep.sum()), "dropped": int((~keep).sum())}
+    return model
+
+
+def _fit_once(s, d, *, hidden, seed, restarts, val_fraction, max_fail, epochs, settings):
+    """One fit on validated inputs (see :func:`fit_depth_model`)."""
+    from .model import DepthModel
+
     base = settings or LMSettings()
     cfg = LMSettings(**{**asdict(base), "max_fail": max_fail, "epochs": epochs})
 

@@ -89,6 +89,7 @@ def reproduce(
     table2: bool = True,
     figures: bool = True,
     progress: bool = True,
+    robust_fit: bool = False,
 ) -> dict:
     """Runs the whole experiment; see the module docstring for what lands in ``out``.
 
@@ -108,6 +109,9 @@ def reproduce(
         Surface detector of the reconstruction.
     table2, figures : bool
         Run the planner experiment / draw the figures.
+    robust_fit : bool
+        Fit with the trimmed refit (:func:`cavityplan.fitting.fit_depth_model`, ``robust``)
+        instead of the paper's plain Levenberg-Marquardt fit.
 
     Returns
     -------
@@ -139,6 +143,7 @@ def reproduce(
         "quick": bool(quick),
         "seed": int(seed),
         "method": method,
+        "robust_fit": bool(robust_fit),
         "python": platform.python_version(),
     }
     t0 = time.perf_counter()
@@ -161,7 +166,7 @@ def reproduce(
     timings["reconstruct_and_process_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    result, fits = table1(ds, records, seed=seed, progress=progress)
+    result, fits = table1(ds, records, seed=seed, progress=progress, robust=robust_fit)
     (out / "models").mkdir()
     for name, by_h in fits.items():
         for h, m in by_h.items():
@@ -251,6 +256,11 @@ def print_summary(record: dict, out) -> None:
         )
         if "truth_dice_mean" in s:
             print(f"  vs truth: prediction dice {pct(s['truth_dice_mean'])}, reconstruction dice {pct(s.get('measured_vs_truth_dice_mean'))}")
+        if s.get("good_reconstruction_cavities"):
+            print(
+                f"  on the {s['good_reconstruction_cavities']} test cavities reconstructed at >= {100 * s['good_reconstruction_threshold']:.0f} % dice: "
+                f"dice vs measured {pct(s['good_reconstruction_dice_mean'])}"
+            )
     if record.get("table2_mean_success_rate") is not None:
         print(f"  Table II: mean planning success {pct(record['table2_mean_success_rate'])} (paper 97.98 %)")
     for f in record.get("failures", []):

@@ -42,6 +42,8 @@ ROI_RADIUS = 1.0
 #: Grid step (mm) of the measured and true depth fields on the laser plane (0.01 changes dice by
 #: ~1e-4 and costs 6x the quadrature: grid lines are kinks of the integrands).
 FIELD_STEP = 0.02
+#: Reconstruction-vs-truth dice above which a test cavity counts as well reconstructed (diagnostic).
+GOOD_RECONSTRUCTION = 0.95
 #: Relative tolerance of the volume integrals (Table I reports 2 decimals of a percent).
 VOLUME_TOL = 1e-6
 
@@ -144,8 +146,10 @@ def regression_errors(model: DepthModel, s, d) -> dict:
     return {"rmse_mm": float(np.sqrt(np.mean(r * r))), "mae_mm": float(np.mean(np.abs(r)))}
 
 
-def fit_model_set(ds: CavityDataset, model: str, *, hidden=HIDDEN, seed: int = 0, train=TRAIN, test=TEST, restarts: int = 5):
+def fit_model_set(ds: CavityDataset, model: str, *, hidden=HIDDEN, seed: int = 0, train=TRAIN, test=TEST, restarts: int = 5, robust: bool = False):
     """Fits H in ``hidden`` on the training cavities of ``model``; returns (fits, regression rows).
+
+    ``robust`` selects the trimmed refit of :func:`cavityplan.fitting.fit_depth_model` (not the paper's).
 
     Raises
     ------
@@ -155,7 +159,7 @@ def fit_model_set(ds: CavityDataset, model: str, *, hidden=HIDDEN, seed: int = 0
     (s, d, idx), (s_te, d_te, _) = ds.split(model, train=train, test=test)
     fits, rows = {}, []
     for h in hidden:
-        m = DepthModel.fit(s, d, h, seed=seed, restarts=restarts, groups=idx)
+        m = DepthModel.fit(s, d, h, seed=seed, restarts=restarts, groups=idx, robust=robust)
         fits[h] = m
         rows.append({"hidden": int(h), **regression_errors(m, s_te, d_te), "n_train": int(s.size), "n_test": int(s_te.size)})
     return fits, rows
@@ -324,8 +328,18 @@ def _score_against_truth(model, rec, *, measured_pts, roi_radius, step) -> dict:
     }
 
 
-def table1(ds: CavityDataset, records: list[CavityRecord], *, seed: int = 0, hidden=HIDDEN, restarts: int = 5, progress: bool = True, truth: bool = True):
-    """Fits and scores every model of a processed dataset.
+def table1(
+    ds: CavityDataset,
+    records: list[CavityRecord],
+    *,
+    seed: int = 0,
+    hidden=HIDDEN,
+    restarts: int = 5,
+    progress: bool = True,
+    truth: bool = True,
+    robust: bool = False,
+):
+    """Fits and scores every model of a processed dataset (``robust``: trimmed refit, not the paper's).
 
     Returns
     -------
@@ -354,7 +368,7 @@ def table1(ds: CavityDataset, records: list[CavityRecord], *, seed: int = 0, hid
                 {"model": name, "reason": f"needs at least two training cavities of {list(TRAIN)} and one test cavity of {list(TEST)}; has {sorted(have)}"}
             )
             continue
-        f, reg = fit_model_set(ds, name, hidden=hidden, seed=seed, restarts=restarts, train=train, test=test)
+        f, reg = fit_model_set(ds, name, hidden=hidden, seed=seed, restarts=restarts, train=train, test=test, robust=robust)
         fits[name] = f
         tests = []
         for i in test:
@@ -374,6 +388,7 @@ def table1(ds: CavityDataset, records: list[CavityRecord], *, seed: int = 0, hid
             entry["missing_cavities"] = missing
         out_models.append(entry)
     result = {
+        "fit": "robust (trimmed refit, not the paper's)" if robust else "paper (Levenberg-Marquardt on all tuples)",
         "columns": {
             "regression": "RMSE/MAE (mm) of each fitted network on the tuples of test cavities 2, 4, 6",
             "test_cavities": "fitted H = 1 model at the estimated laser centre vs the MEASURED (reconstructed) cavity; ratios are fractions; dice = the paper's 3D-cavity-IoU, jaccard = V_ovl/(V_pred+V_meas-V_ovl)",
@@ -422,6 +437,13 @@ def summarise(models: list[dict]) -> dict:
         mv = [t["truth"]["measured"][key] for m in models for t in m["test_cavities"] if "truth" in t]
         if mv:
             s[f"measured_vs_truth_{key}_mean"] = _mean(mv)
+    # Diagnostic (uses the truth only to pick cavities): dice against the measured cavity over
+    # the test cavities whose reconstruction itself scores >= GOOD_RECONSTRUCTION against the truth.
+    good = [t["dice"] for m in models for t in m["test_cavities"] if "truth" in t and t["truth"]["measured"]["dice"] >= GOOD_RECONSTRUCTION]
+    if any("truth" in t for m in models for t in m["test_cavities"]):
+        s["good_reconstruction_threshold"] = GOOD_RECONSTRUCTION
+        s["good_reconstruction_cavities"] = len(good)
+        s["good_reconstruction_dice_mean"] = _mean(good)
     ce = [t["truth"]["center_error_mm"] for m in models for t in m["test_cavities"] if "truth" in t]
     if ce:
         s["center_error_mm_mean"] = _mean(ce)
@@ -542,6 +564,10 @@ def table1_markdown(result: dict) -> str:
         lines += ["", f"Mean prediction dice against the truth: {_pct(s.get('truth_dice_mean'))} % "
                   f"(Jaccard {_pct(s.get('truth_jaccard_mean'))} %); reconstruction vs truth dice "
                   f"{_pct(s.get('measured_vs_truth_dice_mean'))} %.", ""]  # fmt: skip
+        if s.get("good_reconstruction_cavities"):
+            lines += [f"Over the {s['good_reconstruction_cavities']} test cavities whose reconstruction scores >= "
+                      f"{100 * GOOD_RECONSTRUCTION:.0f} % dice against the truth, the prediction's dice against the measured "
+                      f"cavity averages {_pct(s['good_reconstruction_dice_mean'])} %.", ""]  # fmt: skip
     if result.get("skipped") or result.get("failures"):
         lines += ["## Not scored", ""]
         for f in result.get("failures", []):
