@@ -489,3 +489,21 @@ def test_model_accepted_as_field_and_to_dict(rng):
     assert set(d) >= {"v_pred", "v_truth", "v_overlap", "undercut", "overcut", "dice", "jaccard", "nodes", "error_estimate"}
     assert d["method"] == "radial"
     assert isinstance(DepthModel, type)
+
+
+def test_radial_and_cartesian_methods_agree(rng):
+    # An offset of 1e-13 mm forces the 2-D path on what is, to rounding, the 1-D problem.
+    for hidden in (1, 3):
+        mp, mt = random_model(rng, hidden), random_model(rng, hidden)
+        a = volume_metrics(RadialDepth(mp), RadialDepth(mt, scale=0.9))
+        b = volume_metrics(RadialDepth(mp, (1e-13, 0.0)), RadialDepth(mt, scale=0.9), tol=1e-10)
+        assert (a.method, b.method) == ("radial", "cartesian")
+        for k in ("v_pred", "v_truth", "v_overlap", "v_under", "v_over"):
+            assert getattr(b, k) == pytest.approx(getattr(a, k), rel=1e-9, abs=1e-12), k
+
+
+def test_default_tolerance_depends_on_field_kind():
+    grid = _sample("paraboloid", 0.4, 0.8, 0.05)
+    assert volume_metrics(GOOD, GOOD).tol == 1e-10
+    assert volume_metrics(grid, GOOD).tol == 1e-8
+    assert volume_metrics(grid, GOOD, tol=1e-6).tol == 1e-6

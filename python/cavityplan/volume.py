@@ -33,6 +33,7 @@ from ._validate import as_float_array
 from .model import DepthModel
 
 __all__ = [
+    "DEFAULT_GRID_TOL",
     "DEFAULT_TOL",
     "GridDepth",
     "LaserPlane",
@@ -44,8 +45,12 @@ __all__ = [
     "volume_metrics",
 ]
 
-#: Default relative tolerance of :func:`volume_metrics` (relative to max(V_pred, V_truth)).
+#: Default relative tolerance of :func:`volume_metrics` (relative to max(V_pred, V_truth))
+#: for radial fields: cheap there (about 100 nodes on the beam axis).
 DEFAULT_TOL = 1e-10
+#: Default when a field is a grid: its own interpolation error (O(step^2)) is far larger,
+#: and the cost is set by the grid lines (a few million nodes for a 0.01 mm grid) anyway.
+DEFAULT_GRID_TOL = 1e-8
 
 
 class LaserPlane:
@@ -409,7 +414,9 @@ def _as_field(arg: str, f):
     return f._field
 
 
-def volume_metrics(pred, truth, roi_radius: float = 1.0, *, tol: float = DEFAULT_TOL, max_nodes: int = 20_000_000) -> VolumeMetrics:
+def volume_metrics(
+    pred, truth, roi_radius: float = 1.0, *, tol: float | None = None, max_nodes: int = 20_000_000
+) -> VolumeMetrics:
     """Volumetric metrics of a predicted against a measured cavity over the ROI disk.
 
     Parameters
@@ -419,8 +426,10 @@ def volume_metrics(pred, truth, roi_radius: float = 1.0, *, tol: float = DEFAULT
         Negative depths count as 0 in both.
     roi_radius : float
         Radius of the ROI disk centred on the beam axis (mm), > 0.
-    tol : float
+    tol : float, optional
         Requested error of every integral relative to max(V_pred, V_truth), in [1e-14, 0.1].
+        Default :data:`DEFAULT_TOL` (1e-10), or :data:`DEFAULT_GRID_TOL` (1e-8) when a
+        field is a :class:`GridDepth`.
     max_nodes : int
         Work limit (field-pair evaluations). Hitting it returns ``converged=False`` and warns.
 
@@ -438,6 +447,8 @@ def volume_metrics(pred, truth, roi_radius: float = 1.0, *, tol: float = DEFAULT
     """
     p = _as_field("pred", pred)
     t = _as_field("truth", truth)
+    if tol is None:
+        tol = DEFAULT_GRID_TOL if "grid" in (p.kind, t.kind) else DEFAULT_TOL
     roi_radius = float(roi_radius)
     if not np.isfinite(roi_radius) or roi_radius <= 0:
         raise ValueError(f"roi_radius: must be > 0 mm, got {roi_radius}")

@@ -12,9 +12,10 @@
 //! jaccard = V_ovl / (V_pred + V_truth - V_ovl)
 //! ```
 //!
-//! Quadrature ([`quad`]): adaptive Gauss-Kronrod G7/K15 with the kinks of the integrands
-//! (where a field crosses 0 or the two fields cross) found by root refinement along each
-//! line and used as breakpoints, so smooth pieces converge fast.
+//! Quadrature ([`quad`]): adaptive Gauss-Kronrod (G7/K15, or G3/K7 where structural
+//! breakpoints already cut a range into more than 8 pieces) with the kinks of the
+//! integrands (where a field crosses 0 or the two fields cross) found by root refinement
+//! along each line and used as breakpoints, so smooth pieces converge fast.
 //!
 //! * Two radial fields centred on the beam axis: the integrals are 2 pi int q(r) r dr over
 //!   [0, R], a 1-D problem whose crossing radii are split exactly ([`Method::Radial`]).
@@ -22,7 +23,10 @@
 //!   removes the square-root ends of the chords), inner over u on the chord, with
 //!   breakpoints at each field's structural kinks (grid lines, the rims and zero-crossing
 //!   circles and centre of radial fields) and at the crossings found along each line
-//!   ([`Method::Cartesian`]).
+//!   ([`Method::Cartesian`]). Where the number of crossings on a line changes between two
+//!   outer nodes (a crossing curve tangent to the lines), the outer piece is split there
+//!   (for radial fields; see [`quad::outer`]), because both rules of a pair can miss that
+//!   (w - w0)^(3/2) singularity alike.
 //!
 //! The tolerance is relative to max(V_pred, V_truth) and applies to all five integrals.
 
@@ -308,11 +312,11 @@ fn cartesian(
     sort_dedup(&mut phib, 1e-14);
     let mut ub: Vec<f64> = Vec::new();
     let mut inner_pieces = 0usize;
-    let mut g = |phi: f64, budget: &mut Budget| -> (Q, Q) {
+    let mut g = |phi: f64, budget: &mut Budget| -> (Q, Q, usize) {
         let w = roi * phi.sin();
         let c = roi * phi.cos();
         if c <= 0.0 {
-            return (ZERO, ZERO);
+            return (ZERO, ZERO, 0);
         }
         ub.clear();
         ub.push(-c);
@@ -329,9 +333,10 @@ fn cartesian(
             v[i] *= c;
             e[i] *= c;
         }
-        (v, e)
+        (v, e, r.roots)
     };
-    let (res, lines) = quad::outer(&mut g, &phib, tol, 0.0, 1e-13, budget);
+    let topology = !matches!(pred, DepthField::Grid(_)) && !matches!(truth, DepthField::Grid(_));
+    let (res, lines) = quad::outer(&mut g, &phib, tol, 0.0, 1e-13, topology, budget);
     Integrals {
         value: res.value,
         err: res.err,

@@ -60,20 +60,79 @@ const WG: [f64; 4] = [
     0.417_959_183_673_469_387_755_102_040_816_327,
 ];
 
-/// The 15 nodes on [-1, 1] in increasing order, with Kronrod and Gauss weights (0 off-Gauss).
-fn rule() -> [(f64, f64, f64); 15] {
+#[allow(clippy::excessive_precision)]
+/// Kronrod nodes of the 7-point rule (positive half, descending; QUADPACK qk7 digits).
+const XGK7: [f64; 4] = [
+    0.960_491_268_708_020_283_423_507_092_629_080,
+    0.774_596_669_241_483_377_035_853_079_956_480,
+    0.434_243_749_346_802_558_002_071_502_844_628,
+    0.0,
+];
+#[allow(clippy::excessive_precision)]
+const WGK7: [f64; 4] = [
+    0.104_656_226_026_467_265_193_823_857_192_073,
+    0.268_488_089_868_333_440_728_569_280_666_710,
+    0.401_397_414_775_962_222_905_051_818_618_432,
+    0.450_916_538_658_474_142_345_110_087_045_571,
+];
+/// Gauss 3-point weights of XGK7[1] and XGK7[3].
+#[allow(clippy::excessive_precision)]
+const WG3: [f64; 2] = [
+    0.555_555_555_555_555_555_555_555_555_555_556,
+    0.888_888_888_888_888_888_888_888_888_888_889,
+];
+
+/// A Gauss-Kronrod pair: K15/G7 (default) or K7/G3 (for the many short pieces between
+/// the lines of a grid, where the fields are nearly polynomial).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rule {
+    K15,
+    K7,
+}
+
+const fn build15() -> [(f64, f64, f64); 15] {
     let mut r = [(0.0, 0.0, 0.0); 15];
-    for i in 0..8 {
+    let mut i = 0;
+    while i < 8 {
         let wg = if i % 2 == 1 { WG[i / 2] } else { 0.0 };
         r[i] = (-XGK[i], WGK[i], wg);
         r[14 - i] = (XGK[i], WGK[i], wg);
+        i += 1;
     }
     r
 }
 
-/// Rule nodes and weights on [-1, 1], increasing: (node, kronrod weight, gauss weight).
-pub fn nodes() -> [(f64, f64, f64); 15] {
-    rule()
+const fn build7() -> [(f64, f64, f64); 7] {
+    let mut r = [(0.0, 0.0, 0.0); 7];
+    let mut i = 0;
+    while i < 4 {
+        let wg = if i % 2 == 1 { WG3[i / 2] } else { 0.0 };
+        r[i] = (-XGK7[i], WGK7[i], wg);
+        r[6 - i] = (XGK7[i], WGK7[i], wg);
+        i += 1;
+    }
+    r
+}
+
+const R15: [(f64, f64, f64); 15] = build15();
+const R7: [(f64, f64, f64); 7] = build7();
+
+impl Rule {
+    /// Nodes on [-1, 1] in increasing order with (Kronrod, Gauss) weights, 0 off-Gauss.
+    pub fn nodes(self) -> &'static [(f64, f64, f64)] {
+        match self {
+            Rule::K15 => &R15,
+            Rule::K7 => &R7,
+        }
+    }
+    /// K15 for a few long pieces, K7 when the structure already cuts the range finely.
+    pub fn for_pieces(n: usize) -> Rule {
+        if n > 8 {
+            Rule::K7
+        } else {
+            Rule::K15
+        }
+    }
 }
 
 /// The five integrands at one point.
@@ -144,11 +203,16 @@ pub struct LineResult {
     pub pieces: usize,
     /// Whether the tolerance was met (false: budget exhausted or pieces too short to split).
     pub converged: bool,
+    /// Sign-change roots split at (the line's crossing structure; see [`outer`]).
+    pub roots: usize,
 }
 
 /// Where the three sign-tracked functions change sign between two samples.
 enum Scan {
     None,
+    /// |g| has a sampled local minimum whose parabola dips through 0: probably two close
+    /// roots between samples; split at the parabola's vertex so both become visible.
+    Touch(f64),
     Bracket {
         comp: usize,
         x0: f64,
@@ -168,10 +232,10 @@ fn comp(c: usize, dp: f64, dt: f64) -> f64 {
 }
 
 /// First sign change of D_pred, D_truth or D_pred - D_truth along the ordered samples.
-fn scan(xs: &[f64; 17], vals: &[(f64, f64); 17]) -> Scan {
+fn scan(xs: &[f64], vals: &[(f64, f64)]) -> Scan {
     for c in 0..3 {
         let mut last: Option<(f64, f64)> = None;
-        for i in 0..17 {
+        for i in 0..xs.len() {
             let v = comp(c, vals[i].0, vals[i].1);
             if v == 0.0 {
                 continue;
@@ -188,6 +252,34 @@ fn scan(xs: &[f64; 17], vals: &[(f64, f64); 17]) -> Scan {
                 }
             }
             last = Some((xs[i], v));
+        }
+    }
+    for c in 0..3 {
+        let g = |i: usize| comp(c, vals[i].0, vals[i].1);
+        let scale = (0..xs.len()).fold(0.0_f64, |m, i| m.max(g(i).abs()));
+        for i in 1..xs.len() - 1 {
+            let (g0, g1, g2) = (g(i - 1), g(i), g(i + 1));
+            if g0 == 0.0 || g1 == 0.0 || g2 == 0.0 {
+                continue;
+            }
+            let s = g1.signum();
+            if s * g1 > s * g0 || s * g1 > s * g2 {
+                continue;
+            }
+            // Parabola through the three samples (divided differences), its vertex value.
+            let (x0, x1, x2) = (xs[i - 1], xs[i], xs[i + 1]);
+            let d01 = (g1 - g0) / (x1 - x0);
+            let d12 = (g2 - g1) / (x2 - x1);
+            let a = (d12 - d01) / (x2 - x0);
+            if s * a <= 0.0 {
+                continue;
+            }
+            let b = d01 - a * (x0 + x1);
+            let xv = -b / (2.0 * a);
+            let gv = g1 + (xv - x1) * (d01 + a * (xv - x0));
+            if s * gv < -1e-12 * scale && xv > x0 && xv < x2 {
+                return Scan::Touch(xv);
+            }
         }
     }
     Scan::None
@@ -237,54 +329,66 @@ fn refine<F: FnMut(f64) -> (f64, f64)>(
 
 enum Eval {
     Done(Piece),
-    Split(f64),
+    /// Split there; `true` when it is a root (not a near-touch).
+    Split(f64, bool),
 }
 
 /// Evaluates the rule on [a, b], or asks for a split at an interior kink.
-fn eval_line_piece<F, W>(f: &mut F, weight: &W, a: f64, b: f64, budget: &mut Budget) -> Eval
+fn eval_line_piece<F, W>(
+    f: &mut F,
+    weight: &W,
+    rule: Rule,
+    a: f64,
+    b: f64,
+    budget: &mut Budget,
+) -> Eval
 where
     F: FnMut(f64) -> (f64, f64),
     W: Fn(f64) -> f64,
 {
     let hl = 0.5 * (b - a);
     let mid = 0.5 * (a + b);
-    let r = rule();
+    let r = rule.nodes();
+    let n = r.len() + 2;
     let mut xs = [0.0; 17];
     let mut vals = [(0.0, 0.0); 17];
     xs[0] = a;
-    xs[16] = b;
-    for i in 0..15 {
+    xs[n - 1] = b;
+    for i in 0..r.len() {
         xs[i + 1] = mid + hl * r[i].0;
     }
-    for i in 0..17 {
+    for i in 0..n {
         vals[i] = f(xs[i]);
     }
-    budget.used += 17;
+    budget.used += n;
     let len = b - a;
     let margin = 1e-9 * len;
-    if let Scan::Bracket {
-        comp,
-        x0,
-        f0,
-        x1,
-        f1,
-    } = scan(&xs, &vals)
-    {
-        let root = refine(
-            f,
+    match scan(&xs[..n], &vals[..n]) {
+        Scan::Bracket {
             comp,
-            (x0, f0),
-            (x1, f1),
-            1e-13 * len.max(f64::MIN_POSITIVE),
-            budget,
-        );
-        if root > a + margin && root < b - margin {
-            return Eval::Split(root);
+            x0,
+            f0,
+            x1,
+            f1,
+        } => {
+            let root = refine(
+                f,
+                comp,
+                (x0, f0),
+                (x1, f1),
+                1e-13 * len.max(f64::MIN_POSITIVE),
+                budget,
+            );
+            if root > a + margin && root < b - margin {
+                return Eval::Split(root, true);
+            }
         }
+        Scan::Touch(x) if x > a + margin && x < b - margin => return Eval::Split(x, false),
+        _ => {}
     }
     let mut k = ZERO;
     let mut g = ZERO;
-    for i in 0..15 {
+    for i in 0..r.len() {
         let q = quantities(vals[i + 1].0, vals[i + 1].1);
         let wt = weight(xs[i + 1]) * hl;
         add(&mut k, &q, wt * r[i].1);
@@ -321,6 +425,7 @@ where
     F: FnMut(f64) -> (f64, f64),
     W: Fn(f64) -> f64,
 {
+    let rule = Rule::for_pieces(breaks.len().saturating_sub(1));
     let mut heap: BinaryHeap<Piece> = BinaryHeap::new();
     let mut done: Vec<Piece> = Vec::new(); // too short to split further
     let mut pending: Vec<(f64, f64)> = Vec::new();
@@ -331,16 +436,19 @@ where
     }
     let mut total = ZERO;
     let mut total_err = ZERO;
+    let mut roots = 0usize;
     let process = |pending: &mut Vec<(f64, f64)>,
                    heap: &mut BinaryHeap<Piece>,
                    done: &mut Vec<Piece>,
                    total: &mut Q,
                    total_err: &mut Q,
                    budget: &mut Budget,
+                   roots: &mut usize,
                    f: &mut F| {
         while let Some((a, b)) = pending.pop() {
-            match eval_line_piece(f, weight, a, b, budget) {
-                Eval::Split(x) => {
+            match eval_line_piece(f, weight, rule, a, b, budget) {
+                Eval::Split(x, is_root) => {
+                    *roots += usize::from(is_root);
                     pending.push((a, x));
                     pending.push((x, b));
                 }
@@ -363,6 +471,7 @@ where
         &mut total,
         &mut total_err,
         budget,
+        &mut roots,
         f,
     );
     let converged = loop {
@@ -388,6 +497,7 @@ where
             &mut total,
             &mut total_err,
             budget,
+            &mut roots,
             f,
         );
     };
@@ -404,33 +514,47 @@ where
         err,
         pieces,
         converged,
+        roots,
     }
 }
 
-/// Adaptive integral of a vector function `g(x) -> (value, inner error)` over the pieces
-/// between consecutive `breaks`. A piece's error is |K15 - G7| plus the Kronrod-weighted
-/// inner errors. Stops as [`line`] does; `g` charges its own work to the budget.
+/// Adaptive integral of a vector function `g(x) -> (value, inner error, signature)` over
+/// the pieces between consecutive `breaks`. A piece's error is |K - G| plus the
+/// Kronrod-weighted inner errors. Stops as [`line`] does; `g` charges its own work.
+///
+/// The signature is the number of crossings the inner line found. Where it changes between
+/// two nodes of a piece, a crossing curve is tangent to the lines somewhere in between: the
+/// line integral has a (w - w0)^(3/2) singularity there that both rules of the pair can
+/// miss alike (same error, small |K - G|). The change is located by bisection on the
+/// signature (to 1e-7 of the piece) and the piece is split there, so the singularity sits
+/// at a piece end, where the adaptive refinement sees it. Only with `topology`: a grid
+/// field crosses a near-equal field along a maze of tiny curves, far too many to locate.
 pub fn outer<G>(
     g: &mut G,
     breaks: &[f64],
     tol_rel: f64,
     eps_abs: f64,
     min_len: f64,
+    topology: bool,
     budget: &mut Budget,
 ) -> (LineResult, usize)
 where
-    G: FnMut(f64, &mut Budget) -> (Q, Q),
+    G: FnMut(f64, &mut Budget) -> (Q, Q, usize),
 {
-    let r = rule();
+    let r = Rule::for_pieces(breaks.len().saturating_sub(1)).nodes();
+    let span = breaks.last().copied().unwrap_or(0.0) - breaks.first().copied().unwrap_or(0.0);
+    let min_topo = 1e-7 * span;
     let mut calls = 0usize;
-    let mut eval = |a: f64, b: f64, budget: &mut Budget, calls: &mut usize| -> Piece {
+    let mut eval = |a: f64, b: f64, budget: &mut Budget, calls: &mut usize| -> Eval {
         let hl = 0.5 * (b - a);
         let mid = 0.5 * (a + b);
         let mut k = ZERO;
         let mut gs = ZERO;
         let mut inner = ZERO;
-        for i in 0..15 {
-            let (v, e) = g(mid + hl * r[i].0, budget);
+        let mut sig = [0usize; 15];
+        for i in 0..r.len() {
+            let (v, e, s) = g(mid + hl * r[i].0, budget);
+            sig[i] = s;
             *calls += 1;
             add(&mut k, &v, hl * r[i].1);
             add(&mut inner, &e, hl * r[i].1);
@@ -438,31 +562,67 @@ where
                 add(&mut gs, &v, hl * r[i].2);
             }
         }
+        if topology && b - a > min_topo {
+            if let Some(i) = (0..r.len() - 1).find(|&i| sig[i] != sig[i + 1]) {
+                let (mut lo, mut hi) = (mid + hl * r[i].0, mid + hl * r[i + 1].0);
+                let s_lo = sig[i];
+                for _ in 0..40 {
+                    if hi - lo <= 1e-7 * (b - a) {
+                        break;
+                    }
+                    let m = 0.5 * (lo + hi);
+                    let (_, _, s) = g(m, budget);
+                    *calls += 1;
+                    if s == s_lo {
+                        lo = m;
+                    } else {
+                        hi = m;
+                    }
+                }
+                let x = 0.5 * (lo + hi);
+                let margin = 1e-9 * (b - a);
+                if x > a + margin && x < b - margin {
+                    return Eval::Split(x, true);
+                }
+            }
+        }
         let mut err = ZERO;
         for i in 0..5 {
             err[i] = (k[i] - gs[i]).abs() + inner[i];
         }
-        Piece {
+        Eval::Done(Piece {
             a,
             b,
             k,
             err,
             key: max5(&err),
-        }
+        })
     };
     let mut heap: BinaryHeap<Piece> = BinaryHeap::new();
     let mut done: Vec<Piece> = Vec::new();
     let mut total = ZERO;
     let mut total_err = ZERO;
-    for ab in breaks.windows(2) {
-        if ab[1] > ab[0] {
-            let p = eval(ab[0], ab[1], budget, &mut calls);
-            add(&mut total, &p.k, 1.0);
-            add(&mut total_err, &p.err, 1.0);
-            heap.push(p);
-        }
-    }
+    let mut tangencies = 0usize;
+    let mut pending: Vec<(f64, f64)> = breaks
+        .windows(2)
+        .filter(|ab| ab[1] > ab[0])
+        .map(|ab| (ab[0], ab[1]))
+        .collect();
     let converged = loop {
+        while let Some((a, b)) = pending.pop() {
+            match eval(a, b, budget, &mut calls) {
+                Eval::Split(x, _) => {
+                    tangencies += 1;
+                    pending.push((a, x));
+                    pending.push((x, b));
+                }
+                Eval::Done(p) => {
+                    add(&mut total, &p.k, 1.0);
+                    add(&mut total_err, &p.err, 1.0);
+                    heap.push(p);
+                }
+            }
+        }
         let target = eps_abs.max(tol_rel * total[0].max(total[1]));
         if max5(&total_err) <= target {
             break true;
@@ -480,12 +640,8 @@ where
         add(&mut total, &p.k, -1.0);
         add(&mut total_err, &p.err, -1.0);
         let m = 0.5 * (p.a + p.b);
-        for (a, b) in [(p.a, m), (m, p.b)] {
-            let q = eval(a, b, budget, &mut calls);
-            add(&mut total, &q.k, 1.0);
-            add(&mut total_err, &q.err, 1.0);
-            heap.push(q);
-        }
+        pending.push((p.a, m));
+        pending.push((m, p.b));
     };
     let mut value = ZERO;
     let mut err = ZERO;
@@ -500,6 +656,7 @@ where
             err,
             pieces,
             converged,
+            roots: tangencies,
         },
         calls,
     )
@@ -510,9 +667,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn rule_is_exact_on_polynomials() {
-        let r = rule();
-        for deg in 0..=22 {
+    fn rules_are_exact_on_polynomials() {
+        for (rule, kdeg, gdeg) in [(Rule::K15, 22, 13), (Rule::K7, 11, 5)] {
+            check_rule(rule.nodes(), kdeg, gdeg);
+        }
+    }
+
+    fn check_rule(r: &[(f64, f64, f64)], kdeg: i32, gdeg: i32) {
+        for deg in 0..=kdeg {
             let exact = if deg % 2 == 0 {
                 2.0 / (deg as f64 + 1.0)
             } else {
@@ -521,11 +683,14 @@ mod tests {
             let k: f64 = r.iter().map(|(x, wk, _)| wk * x.powi(deg)).sum();
             assert!(
                 (k - exact).abs() < 1e-14,
-                "K15 degree {deg}: {k} vs {exact}"
+                "Kronrod degree {deg}: {k} vs {exact}"
             );
-            if deg <= 13 {
+            if deg <= gdeg {
                 let g: f64 = r.iter().map(|(x, _, wg)| wg * x.powi(deg)).sum();
-                assert!((g - exact).abs() < 1e-14, "G7 degree {deg}: {g} vs {exact}");
+                assert!(
+                    (g - exact).abs() < 1e-14,
+                    "Gauss degree {deg}: {g} vs {exact}"
+                );
             }
         }
     }
