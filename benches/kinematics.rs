@@ -1,5 +1,5 @@
 //! Criterion benches of the forward kinematics and its Jacobian products.
-use cavityplan::kinematics::{self, Config};
+use cavityplan::kinematics::{self, Config, Want};
 use cavityplan::DepthNet;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use std::hint::black_box;
@@ -41,47 +41,35 @@ fn bench(c: &mut Criterion) {
             if m >= 100_000 {
                 g.sample_size(10);
             }
-            let (mut q, mut d, mut s, mut jac) = (
-                vec![0.0; 3 * m],
-                vec![0.0; m],
-                vec![0.0; m],
-                vec![0.0; 18 * m],
-            );
-            g.bench_with_input(BenchmarkId::new("forward", m), &pts, |b, p| {
-                b.iter(|| {
-                    kinematics::forward_into(
-                        black_box(p),
-                        &cfg,
-                        &n,
-                        parallel,
-                        &mut q,
-                        &mut d,
-                        &mut s,
-                    )
-                    .expect("fk")
-                })
-            });
-            g.bench_with_input(BenchmarkId::new("jacobian", m), &pts, |b, p| {
-                b.iter(|| {
-                    kinematics::jacobian_into(black_box(p), &cfg, &n, parallel, &mut jac)
-                        .expect("jac")
-                })
-            });
-            g.bench_with_input(BenchmarkId::new("forward_jacobian", m), &pts, |b, p| {
-                b.iter(|| {
-                    kinematics::forward_jacobian_into(
-                        black_box(p),
-                        &cfg,
-                        &n,
-                        parallel,
-                        &mut q,
-                        &mut d,
-                        &mut s,
-                        &mut jac,
-                    )
-                    .expect("fk+jac")
-                })
-            });
+            for (name, want) in [
+                (
+                    "forward",
+                    Want {
+                        points: true,
+                        jacobian: false,
+                    },
+                ),
+                (
+                    "jacobian",
+                    Want {
+                        points: false,
+                        jacobian: true,
+                    },
+                ),
+                (
+                    "forward_jacobian",
+                    Want {
+                        points: true,
+                        jacobian: true,
+                    },
+                ),
+            ] {
+                g.bench_with_input(BenchmarkId::new(name, m), &pts, |b, p| {
+                    b.iter(|| {
+                        kinematics::evaluate(black_box(p), &cfg, &n, parallel, want).expect("fk")
+                    })
+                });
+            }
             g.bench_with_input(BenchmarkId::new("normal_equations", m), &pts, |b, p| {
                 b.iter(|| {
                     kinematics::normal_equations(black_box(p), &tg, &cfg, &n, parallel).expect("ne")

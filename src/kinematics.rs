@@ -180,141 +180,35 @@ fn use_parallel(m: usize, parallel: bool) -> bool {
     parallel && m >= PARALLEL_THRESHOLD
 }
 
-/// Forward kinematics for all points. `parallel` lets large M use rayon's pool.
-pub fn forward(
-    points: &[[f64; 3]],
-    cfg: &Config,
-    net: &DepthNet,
-    parallel: bool,
-) -> Result<Cavity> {
-    let m = points.len();
-    let mut q = vec![0.0; 3 * m];
-    let mut depth = vec![0.0; m];
-    let mut s = vec![0.0; m];
-    forward_into(points, cfg, net, parallel, &mut q, &mut depth, &mut s)?;
-    Ok(Cavity {
-        points: q.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        depth,
-        s,
-    })
+/// What [`evaluate`] computes: depth and s always, q and the Jacobian on request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Want {
+    pub points: bool,
+    pub jacobian: bool,
 }
 
-/// Forward kinematics written into caller-owned buffers: `q` row-major (M, 3), `depth` and `s` (M,).
-pub fn forward_into(
-    points: &[[f64; 3]],
-    cfg: &Config,
-    net: &DepthNet,
-    parallel: bool,
-    q: &mut [f64],
-    depth: &mut [f64],
-    s: &mut [f64],
-) -> Result<()> {
-    check_points("pre_points", points)?;
-    let m = points.len();
-    if q.len() != 3 * m || depth.len() != m || s.len() != m {
-        return Err(CoreError::arg(
-            "out",
-            format!("buffers must hold M = {m} points"),
-        ));
-    }
-    let v = cfg.direction;
-    let c = cfg.center;
-    let inv_vv = 1.0 / v.norm_squared();
-    let run = |pts: &[[f64; 3]], q: &mut [f64], dd: &mut [f64], ss: &mut [f64]| {
-        let mut b = Block::new();
-        for (((pb, qb), db), sb) in pts
-            .chunks(BLOCK)
-            .zip(q.chunks_mut(3 * BLOCK))
-            .zip(dd.chunks_mut(BLOCK))
-            .zip(ss.chunks_mut(BLOCK))
-        {
-            b.fill(pb, &c, &v, inv_vv, net);
-            for i in 0..b.n {
-                let d = b.d[i];
-                qb[3 * i] = pb[i][0] + d * v.x;
-                qb[3 * i + 1] = pb[i][1] + d * v.y;
-                qb[3 * i + 2] = pb[i][2] + d * v.z;
-            }
-            db.copy_from_slice(&b.d[..b.n]);
-            sb.copy_from_slice(&b.s[..b.n]);
-        }
-    };
-    if use_parallel(m, parallel) {
-        points
-            .par_chunks(CHUNK)
-            .zip(q.par_chunks_mut(3 * CHUNK))
-            .zip(depth.par_chunks_mut(CHUNK))
-            .zip(s.par_chunks_mut(CHUNK))
-            .for_each(|(((p, q), d), s)| run(p, q, d, s));
-    } else {
-        run(points, q, depth, s);
-    }
-    check_finite("predicted depth", depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
-    Ok(())
+/// Output of [`evaluate`], flat row-major buffers ready to hand to numpy without a copy.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Evaluation {
+    /// q_k, (M, 3) row-major; empty unless asked for.
+    pub points: Vec<f64>,
+    /// d_k = f(s_k), (M,).
+    pub depth: Vec<f64>,
+    /// s_k, (M,).
+    pub s: Vec<f64>,
+    /// dq_k/dX, (M, 3, 6) row-major; empty unless asked for.
+    pub jacobian: Vec<f64>,
 }
 
-/// The full Jacobian dq/dX, one 3x6 block per point (columns p_c x, y, z, v_c x, y, z).
-pub fn jacobian(
-    points: &[[f64; 3]],
-    cfg: &Config,
-    net: &DepthNet,
-    parallel: bool,
-) -> Result<Vec<[[f64; 6]; 3]>> {
-    let mut flat = vec![0.0; 18 * points.len()];
-    jacobian_into(points, cfg, net, parallel, &mut flat)?;
-    Ok(flat
-        .chunks_exact(18)
-        .map(|b| {
-            let mut o = [[0.0; 6]; 3];
-            for i in 0..3 {
-                o[i].copy_from_slice(&b[6 * i..6 * i + 6]);
-            }
-            o
-        })
-        .collect())
-}
-
-/// The Jacobian written into a caller-owned row-major (M, 3, 6) buffer.
-pub fn jacobian_into(
-    points: &[[f64; 3]],
-    cfg: &Config,
-    net: &DepthNet,
-    parallel: bool,
-    out: &mut [f64],
-) -> Result<()> {
-    check_points("pre_points", points)?;
-    if out.len() != 18 * points.len() {
-        return Err(CoreError::arg(
-            "out",
-            format!("buffer must hold M x 18 = {} values", 18 * points.len()),
-        ));
-    }
-    let v = cfg.direction;
-    let c = cfg.center;
-    let inv_vv = 1.0 / v.norm_squared();
-    let run = |pts: &[[f64; 3]], o: &mut [f64]| {
-        let mut b = Block::new();
-        for (pb, ob) in pts.chunks(BLOCK).zip(o.chunks_mut(18 * BLOCK)) {
-            b.fill(pb, &c, &v, inv_vv, net);
-            for i in 0..b.n {
-                write_block(&b, i, &v, &mut ob[18 * i..18 * i + 18]);
-            }
-        }
-    };
-    if use_parallel(points.len(), parallel) {
-        points
-            .par_chunks(CHUNK)
-            .zip(out.par_chunks_mut(18 * CHUNK))
-            .for_each(|(p, o)| run(p, o));
-    } else {
-        run(points, out);
-    }
-    Ok(())
-}
-
-/// Writes point i's 3x6 block v G^T + d [0 | I], G = -f' (e_hat, t e_hat), row-major.
 #[inline(always)]
-fn write_block(b: &Block, i: usize, v: &Vector3<f64>, out: &mut [f64]) {
+fn point_q(b: &Block, i: usize, p: &[f64; 3], v: &Vector3<f64>) -> [f64; 3] {
+    let d = b.d[i];
+    [p[0] + d * v.x, p[1] + d * v.y, p[2] + d * v.z]
+}
+
+/// Point i's 3x6 block v G^T + d [0 | I], G = -f' (e_hat, t e_hat), row-major.
+#[inline(always)]
+fn point_jacobian(b: &Block, i: usize, v: &Vector3<f64>) -> [f64; 18] {
     let (fp, t, d) = (b.fp[i], b.t[i], b.d[i]);
     let g = [
         -fp * b.ex[i],
@@ -324,72 +218,152 @@ fn write_block(b: &Block, i: usize, v: &Vector3<f64>, out: &mut [f64]) {
         -fp * t * b.ey[i],
         -fp * t * b.ez[i],
     ];
+    let vv = [v.x, v.y, v.z];
+    let mut out = [0.0; 18];
     for r in 0..3 {
         for j in 0..6 {
-            out[6 * r + j] = v[r] * g[j];
+            out[6 * r + j] = vv[r] * g[j];
         }
         out[6 * r + 3 + r] += d;
     }
+    out
 }
 
-/// Forward kinematics and Jacobian in one pass (they share s, f and f'), into caller-owned
-/// buffers: `q` (M, 3), `depth` and `s` (M,), `jac` (M, 3, 6), all row-major.
-#[allow(clippy::too_many_arguments)]
-pub fn forward_jacobian_into(
+/// Forward kinematics (and, if asked, the Jacobian) of all points in one pass: they share
+/// s, f and f'. Serial runs append to fresh buffers (nothing is zero-filled first); large M
+/// with `parallel` fills preallocated buffers over rayon's pool in fixed chunks.
+pub fn evaluate(
     points: &[[f64; 3]],
     cfg: &Config,
     net: &DepthNet,
     parallel: bool,
-    q: &mut [f64],
-    depth: &mut [f64],
-    s: &mut [f64],
-    jac: &mut [f64],
-) -> Result<()> {
+    want: Want,
+) -> Result<Evaluation> {
     check_points("pre_points", points)?;
     let m = points.len();
-    if q.len() != 3 * m || depth.len() != m || s.len() != m || jac.len() != 18 * m {
-        return Err(CoreError::arg(
-            "out",
-            format!("buffers must hold M = {m} points"),
-        ));
-    }
-    let v = cfg.direction;
-    let c = cfg.center;
+    let (c, v) = (cfg.center, cfg.direction);
     let inv_vv = 1.0 / v.norm_squared();
-    let run = |pts: &[[f64; 3]], q: &mut [f64], dd: &mut [f64], ss: &mut [f64], jj: &mut [f64]| {
-        let mut b = Block::new();
-        for ((((pb, qb), db), sb), jb) in pts
-            .chunks(BLOCK)
-            .zip(q.chunks_mut(3 * BLOCK))
-            .zip(dd.chunks_mut(BLOCK))
-            .zip(ss.chunks_mut(BLOCK))
-            .zip(jj.chunks_mut(18 * BLOCK))
-        {
-            b.fill(pb, &c, &v, inv_vv, net);
-            for i in 0..b.n {
-                let d = b.d[i];
-                qb[3 * i] = pb[i][0] + d * v.x;
-                qb[3 * i + 1] = pb[i][1] + d * v.y;
-                qb[3 * i + 2] = pb[i][2] + d * v.z;
-                write_block(&b, i, &v, &mut jb[18 * i..18 * i + 18]);
-            }
-            db.copy_from_slice(&b.d[..b.n]);
-            sb.copy_from_slice(&b.s[..b.n]);
-        }
-    };
+    let mut out = Evaluation::default();
     if use_parallel(m, parallel) {
+        out.depth = vec![0.0; m];
+        out.s = vec![0.0; m];
+        out.points = vec![0.0; if want.points { 3 * m } else { 0 }];
+        out.jacobian = vec![0.0; if want.jacobian { 18 * m } else { 0 }];
+        let (qw, jw) = (
+            if want.points { 3 } else { 0 },
+            if want.jacobian { 18 } else { 0 },
+        );
+        // Chunks of empty buffers are never yielded, so zip them through padded iterators.
+        let mut q_chunks: Vec<&mut [f64]> = out.points.chunks_mut((qw * CHUNK).max(1)).collect();
+        let mut j_chunks: Vec<&mut [f64]> = out.jacobian.chunks_mut((jw * CHUNK).max(1)).collect();
+        q_chunks.resize_with(m.div_ceil(CHUNK), || &mut []);
+        j_chunks.resize_with(m.div_ceil(CHUNK), || &mut []);
         points
             .par_chunks(CHUNK)
-            .zip(q.par_chunks_mut(3 * CHUNK))
-            .zip(depth.par_chunks_mut(CHUNK))
-            .zip(s.par_chunks_mut(CHUNK))
-            .zip(jac.par_chunks_mut(18 * CHUNK))
-            .for_each(|((((p, q), d), s), j)| run(p, q, d, s, j));
+            .zip(out.depth.par_chunks_mut(CHUNK))
+            .zip(out.s.par_chunks_mut(CHUNK))
+            .zip(q_chunks.into_par_iter())
+            .zip(j_chunks.into_par_iter())
+            .for_each(|((((pc, dc), sc), qc), jc)| {
+                let mut b = Block::new();
+                for (k0, pb) in pc.chunks(BLOCK).enumerate().map(|(n, pb)| (n * BLOCK, pb)) {
+                    b.fill(pb, &c, &v, inv_vv, net);
+                    dc[k0..k0 + b.n].copy_from_slice(&b.d[..b.n]);
+                    sc[k0..k0 + b.n].copy_from_slice(&b.s[..b.n]);
+                    for i in 0..b.n {
+                        let k = k0 + i;
+                        if qw > 0 {
+                            qc[3 * k..3 * k + 3].copy_from_slice(&point_q(&b, i, &pb[i], &v));
+                        }
+                        if jw > 0 {
+                            jc[18 * k..18 * k + 18].copy_from_slice(&point_jacobian(&b, i, &v));
+                        }
+                    }
+                }
+            });
     } else {
-        run(points, q, depth, s, jac);
+        out.depth.reserve_exact(m);
+        out.s.reserve_exact(m);
+        if want.points {
+            out.points.reserve_exact(3 * m);
+        }
+        if want.jacobian {
+            out.jacobian.reserve_exact(18 * m);
+        }
+        let mut b = Block::new();
+        for pb in points.chunks(BLOCK) {
+            b.fill(pb, &c, &v, inv_vv, net);
+            out.depth.extend_from_slice(&b.d[..b.n]);
+            out.s.extend_from_slice(&b.s[..b.n]);
+            for i in 0..b.n {
+                if want.points {
+                    out.points.extend_from_slice(&point_q(&b, i, &pb[i], &v));
+                }
+                if want.jacobian {
+                    out.jacobian.extend_from_slice(&point_jacobian(&b, i, &v));
+                }
+            }
+        }
     }
-    check_finite("predicted depth", depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
-    Ok(())
+    check_finite("predicted depth", &out.depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
+    Ok(out)
+}
+
+/// Forward kinematics for all points. `parallel` lets large M use rayon's pool.
+pub fn forward(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+) -> Result<Cavity> {
+    let e = evaluate(
+        points,
+        cfg,
+        net,
+        parallel,
+        Want {
+            points: true,
+            jacobian: false,
+        },
+    )?;
+    Ok(Cavity {
+        points: e
+            .points
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect(),
+        depth: e.depth,
+        s: e.s,
+    })
+}
+
+/// The full Jacobian dq/dX, one 3x6 block per point (columns p_c x, y, z, v_c x, y, z).
+pub fn jacobian(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+) -> Result<Vec<[[f64; 6]; 3]>> {
+    let e = evaluate(
+        points,
+        cfg,
+        net,
+        parallel,
+        Want {
+            points: false,
+            jacobian: true,
+        },
+    )?;
+    Ok(e.jacobian
+        .chunks_exact(18)
+        .map(|b| {
+            let mut o = [[0.0; 6]; 3];
+            for i in 0..3 {
+                o[i].copy_from_slice(&b[6 * i..6 * i + 6]);
+            }
+            o
+        })
+        .collect())
 }
 
 /// Partial sums of the normal equations over a run of points.
@@ -699,24 +673,40 @@ mod tests {
     fn fused_pass_equals_separate_calls() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let n = net(6, &mut rng);
-        let (pts, cfg) = setup(&mut rng, 300);
-        let m = pts.len();
-        let (mut q, mut d, mut s, mut j) = (
-            vec![0.0; 3 * m],
-            vec![0.0; m],
-            vec![0.0; m],
-            vec![0.0; 18 * m],
-        );
-        forward_jacobian_into(&pts, &cfg, &n, false, &mut q, &mut d, &mut s, &mut j).unwrap();
-        let fk = forward(&pts, &cfg, &n, false).unwrap();
-        let jac = jacobian(&pts, &cfg, &n, false).unwrap();
-        assert_eq!(fk.depth, d);
-        assert_eq!(fk.s, s);
-        let jflat: Vec<f64> = jac
-            .iter()
-            .flat_map(|b| b.iter().flatten().copied())
-            .collect();
-        assert_eq!(jflat, j);
+        for m in [300, PARALLEL_THRESHOLD + 777] {
+            let (pts, cfg) = setup(&mut rng, m);
+            let both = Want {
+                points: true,
+                jacobian: true,
+            };
+            let serial = evaluate(&pts, &cfg, &n, false, both).unwrap();
+            let par = evaluate(&pts, &cfg, &n, true, both).unwrap();
+            assert_eq!(serial, par);
+            let fk = forward(&pts, &cfg, &n, false).unwrap();
+            let jac = jacobian(&pts, &cfg, &n, true).unwrap();
+            assert_eq!(fk.depth, serial.depth);
+            assert_eq!(fk.s, serial.s);
+            let qflat: Vec<f64> = fk.points.iter().flatten().copied().collect();
+            assert_eq!(qflat, serial.points);
+            let jflat: Vec<f64> = jac
+                .iter()
+                .flat_map(|b| b.iter().flatten().copied())
+                .collect();
+            assert_eq!(jflat, serial.jacobian);
+            let only_d = evaluate(
+                &pts,
+                &cfg,
+                &n,
+                true,
+                Want {
+                    points: false,
+                    jacobian: false,
+                },
+            )
+            .unwrap();
+            assert!(only_d.points.is_empty() && only_d.jacobian.is_empty());
+            assert_eq!(only_d.depth, serial.depth);
+        }
     }
 
     #[test]

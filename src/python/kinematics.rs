@@ -2,8 +2,8 @@
 
 use super::convert::{detached, points, vector};
 use super::depth::PyDepthNet;
-use crate::kinematics::{self, Config};
-use numpy::ndarray::{Array1, Array2, Array3};
+use crate::kinematics::{self, Config, Want};
+use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArrayDyn};
 use pyo3::prelude::*;
 
@@ -19,6 +19,30 @@ fn config(
     Config::new(c, v).map_err(super::convert::to_py)
 }
 
+fn array<D: numpy::ndarray::Dimension, Sh: numpy::ndarray::ShapeBuilder<Dim = D>>(
+    shape: Sh,
+    v: Vec<f64>,
+) -> PyResult<numpy::ndarray::Array<f64, D>> {
+    numpy::ndarray::Array::from_shape_vec(shape, v)
+        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(format!("internal error: {e}")))
+}
+
+fn run<'py>(
+    py: Python<'py>,
+    pre_points: &PyReadonlyArrayDyn<'py, f64>,
+    center: &PyReadonlyArrayDyn<'py, f64>,
+    direction: &PyReadonlyArrayDyn<'py, f64>,
+    net: &PyDepthNet,
+    parallel: bool,
+    want: Want,
+) -> PyResult<(usize, kinematics::Evaluation)> {
+    let pts = points("pre_points", pre_points)?;
+    let cfg = config(center, direction)?;
+    let n = &net.inner;
+    let e = detached(py, || kinematics::evaluate(&pts, &cfg, n, parallel, want))?;
+    Ok((pts.len(), e))
+}
+
 /// forward(pre_points (M,3), center (3,), direction (3,), net, parallel) -> (q (M,3), d (M,), s (M,))
 #[pyfunction]
 #[pyo3(signature = (pre_points, center, direction, net, parallel = true))]
@@ -30,29 +54,16 @@ fn forward<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>)> {
-    let pts = points("pre_points", &pre_points)?;
-    let cfg = config(&center, &direction)?;
-    let n = &net.inner;
-    let m = pts.len();
-    let mut q = Array2::<f64>::zeros((m, 3));
-    let mut d = Array1::<f64>::zeros(m);
-    let mut s = Array1::<f64>::zeros(m);
-    {
-        // Freshly allocated standard-layout arrays: their slices always exist.
-        let (qs, ds, ss) = (slice_mut(&mut q)?, slice_mut(&mut d)?, slice_mut(&mut s)?);
-        detached(py, || {
-            kinematics::forward_into(&pts, &cfg, n, parallel, qs, ds, ss)
-        })?;
-    }
-    Ok((q.into_pyarray(py), d.into_pyarray(py), s.into_pyarray(py)))
-}
-
-fn slice_mut<D: numpy::ndarray::Dimension>(
-    a: &mut numpy::ndarray::Array<f64, D>,
-) -> PyResult<&mut [f64]> {
-    a.as_slice_mut().ok_or_else(|| {
-        pyo3::exceptions::PyRuntimeError::new_err("internal error: non-contiguous output buffer")
-    })
+    let want = Want {
+        points: true,
+        jacobian: false,
+    };
+    let (m, e) = run(py, &pre_points, &center, &direction, net, parallel, want)?;
+    Ok((
+        array((m, 3), e.points)?.into_pyarray(py),
+        array(m, e.depth)?.into_pyarray(py),
+        array(m, e.s)?.into_pyarray(py),
+    ))
 }
 
 /// jacobian(pre_points, center, direction, net, parallel) -> (M, 3, 6), columns (p_c x,y,z, v_c x,y,z)
@@ -66,17 +77,12 @@ fn jacobian<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<Bound<'py, PyArray3<f64>>> {
-    let pts = points("pre_points", &pre_points)?;
-    let cfg = config(&center, &direction)?;
-    let n = &net.inner;
-    let mut jac = Array3::<f64>::zeros((pts.len(), 3, 6));
-    {
-        let out = slice_mut(&mut jac)?;
-        detached(py, || {
-            kinematics::jacobian_into(&pts, &cfg, n, parallel, out)
-        })?;
-    }
-    Ok(jac.into_pyarray(py))
+    let want = Want {
+        points: false,
+        jacobian: true,
+    };
+    let (m, e) = run(py, &pre_points, &center, &direction, net, parallel, want)?;
+    Ok(array((m, 3, 6), e.jacobian)?.into_pyarray(py))
 }
 
 /// forward_jacobian(pre_points, center, direction, net, parallel) -> (q, d, s, J (M, 3, 6)) in one pass
@@ -91,30 +97,16 @@ fn forward_jacobian<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>, Bound<'py, PyArray3<f64>>)> {
-    let pts = points("pre_points", &pre_points)?;
-    let cfg = config(&center, &direction)?;
-    let n = &net.inner;
-    let m = pts.len();
-    let mut q = Array2::<f64>::zeros((m, 3));
-    let mut d = Array1::<f64>::zeros(m);
-    let mut s = Array1::<f64>::zeros(m);
-    let mut jac = Array3::<f64>::zeros((m, 3, 6));
-    {
-        let (qs, ds, ss, js) = (
-            slice_mut(&mut q)?,
-            slice_mut(&mut d)?,
-            slice_mut(&mut s)?,
-            slice_mut(&mut jac)?,
-        );
-        detached(py, || {
-            kinematics::forward_jacobian_into(&pts, &cfg, n, parallel, qs, ds, ss, js)
-        })?;
-    }
+    let want = Want {
+        points: true,
+        jacobian: true,
+    };
+    let (m, e) = run(py, &pre_points, &center, &direction, net, parallel, want)?;
     Ok((
-        q.into_pyarray(py),
-        d.into_pyarray(py),
-        s.into_pyarray(py),
-        jac.into_pyarray(py),
+        array((m, 3), e.points)?.into_pyarray(py),
+        array(m, e.depth)?.into_pyarray(py),
+        array(m, e.s)?.into_pyarray(py),
+        array((m, 3, 6), e.jacobian)?.into_pyarray(py),
     ))
 }
 
