@@ -79,7 +79,7 @@ WATER_N_10_6UM = complex(1.178, 0.0669)
 #: Vogel & Venugopalan 2003, Chem. Rev. 103:577, table 1 (2.58 kJ/cm^3).
 WATER_ABLATION_ENTHALPY_J_PER_MM3 = 2.58
 #: Thermal diffusivity of water at ~25 C, mm^2/s (0.143); agarose gels of a few % are
-#: within a few % of water (e.g. Zhang et al. 2005 report 0.14-0.15 for 1-3 % gels).
+#: assumed equal to water's (gels of a few % agarose are ~97 % water).
 WATER_THERMAL_DIFFUSIVITY_MM2_PER_S = 0.143
 
 
@@ -88,8 +88,8 @@ class Laser:
     """The laser: a 10 W CW CO2 laser (paper: Synrad, 10 W)."""
 
     power_W: float = 10.0
-    #: Shot-to-shot relative RMS of the delivered energy (Synrad specifies +/-5-7 %
-    #: power stability; shutter timing adds a little). 5 % RMS.
+    #: Shot-to-shot relative RMS of the delivered energy. Assumption: sealed CO2 lasers of
+    #: this class are specified to a power stability of several per cent; 5 % RMS.
     energy_rms: float = 0.05
     #: Fraction of the delivered energy that ends up ablating (the rest: plume
     #: absorption/shielding, Fresnel loss, heat conducted away below threshold).

@@ -39,12 +39,12 @@ __all__ = ["OctSettings", "render_bscan", "speckle"]
 
 @dataclass(frozen=True)
 class OctSettings:
-    """OCT system constants (an 840 nm spectral-domain OCT such as the paper's Lumedica).
+    """OCT system constants (an 840 nm spectral-domain OCT).
 
-    Values: Lumedica OQ LabScope-class systems specify ~6-7 um axial and ~15 um
-    lateral resolution and ~2 mm imaging depth; the levels are typical of
-    SD-OCT B-scans of phantoms (surface ~15-20 dB above bulk scatter, bulk ~25-30 dB
-    above the noise floor, 45-55 dB displayed range).
+    Values: assumptions typical of 840 nm SD-OCT (the paper names a Lumedica system but
+    not its specifications): ~6 um axial and ~15 um lateral resolution, ~2 mm imaging
+    depth; the levels are typical of SD-OCT B-scans of phantoms (surface ~15-20 dB above
+    bulk scatter, bulk ~25-30 dB above the noise floor, 45-55 dB displayed range).
     """
 
     axial_fwhm_mm: float = 0.006  # in air
