@@ -181,7 +181,11 @@ def incident_vector_for(model: str, index: int, rng: np.random.Generator | None 
 
 @dataclass
 class SimulatedCavity:
-    """One simulated cavity, before writing: truth, scan metadata and a B-scan renderer."""
+    """One simulated cavity, before writing: truth, scan metadata and a B-scan renderer.
+
+    ``truth.simulation["artifacts"]["saturated_columns"]`` ({B-scan: [columns]}) fills in
+    as the B-scans are rendered (:func:`write_cavity` writes truth.json after them).
+    """
 
     model: Model
     index: int
