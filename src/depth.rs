@@ -211,7 +211,8 @@ impl DepthNet {
             .zip(fp.chunks_mut(BLOCK))
         {
             let n = sb.len();
-            let x = &mut x[..n];
+            // Equal-length slices let the compiler drop bounds checks and vectorise.
+            let (x, db, gb) = (&mut x[..n], &mut db[..n], &mut gb[..n]);
             for i in 0..n {
                 x[i] = self.sx * sb[i] + self.ox;
                 db[i] = self.b2;

@@ -159,6 +159,9 @@ impl Block {
     ) {
         let n = pts.len();
         self.n = n;
+        // Equal-length slices let the compiler drop bounds checks and vectorise.
+        let (exs, eys, ezs) = (&mut self.ex[..n], &mut self.ey[..n], &mut self.ez[..n]);
+        let (ss, ts) = (&mut self.s[..n], &mut self.t[..n]);
         for i in 0..n {
             let p = &pts[i];
             let (ax, ay, az) = (p[0] - c.x, p[1] - c.y, p[2] - c.z);
@@ -166,11 +169,11 @@ impl Block {
             let (ex, ey, ez) = (ax - t * v.x, ay - t * v.y, az - t * v.z);
             let s = (ex * ex + ey * ey + ez * ez).sqrt();
             let inv = if s > S_EPS { 1.0 / s } else { 0.0 };
-            self.ex[i] = ex * inv;
-            self.ey[i] = ey * inv;
-            self.ez[i] = ez * inv;
-            self.s[i] = s;
-            self.t[i] = t;
+            exs[i] = ex * inv;
+            eys[i] = ey * inv;
+            ezs[i] = ez * inv;
+            ss[i] = s;
+            ts[i] = t;
         }
         net.eval_into(&self.s[..n], &mut self.d[..n], &mut self.fp[..n]);
     }
