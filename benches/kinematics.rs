@@ -1,5 +1,5 @@
 //! Criterion benches of the forward kinematics and its Jacobian products.
-use cavityplan::kinematics::{self, Config};
+use cavityplan::kinematics::{self, Config, Want};
 use cavityplan::DepthNet;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use std::hint::black_box;
@@ -41,12 +41,35 @@ fn bench(c: &mut Criterion) {
             if m >= 100_000 {
                 g.sample_size(10);
             }
-            g.bench_with_input(BenchmarkId::new("forward", m), &pts, |b, p| {
-                b.iter(|| kinematics::forward(black_box(p), &cfg, &n, parallel).expect("fk"))
-            });
-            g.bench_with_input(BenchmarkId::new("jacobian", m), &pts, |b, p| {
-                b.iter(|| kinematics::jacobian(black_box(p), &cfg, &n, parallel).expect("jac"))
-            });
+            for (name, want) in [
+                (
+                    "forward",
+                    Want {
+                        points: true,
+                        jacobian: false,
+                    },
+                ),
+                (
+                    "jacobian",
+                    Want {
+                        points: false,
+                        jacobian: true,
+                    },
+                ),
+                (
+                    "forward_jacobian",
+                    Want {
+                        points: true,
+                        jacobian: true,
+                    },
+                ),
+            ] {
+                g.bench_with_input(BenchmarkId::new(name, m), &pts, |b, p| {
+                    b.iter(|| {
+                        kinematics::evaluate(black_box(p), &cfg, &n, parallel, want).expect("fk")
+                    })
+                });
+            }
             g.bench_with_input(BenchmarkId::new("normal_equations", m), &pts, |b, p| {
                 b.iter(|| {
                     kinematics::normal_equations(black_box(p), &tg, &cfg, &n, parallel).expect("ne")

@@ -23,6 +23,20 @@ def forward_jacobian(
 def normal_equations(
     pre_points: _F, targets: _F, center: _F, direction: _F, net: DepthNet, parallel: bool = True
 ) -> tuple[_F, _F, float]: ...
+def plan(
+    pre_points: _F, targets: _F, net: DepthNet, x0: _F, lower: _F, upper: _F, eq_a: _F, eq_b: _F, ineq_a: _F, ineq_b: _F,
+    mode: str = "free", tol: float = 1e-10, gtol: float = 1e-10, max_iter: int = 100, recover: bool = True,
+    max_restarts: int = 6, coarse: bool = True, trace: bool = False,
+) -> dict: ...
+def plan_many(
+    pre_points: _F, targets: _F, net: DepthNet, x0: _F, lower: _F, upper: _F, eq_a: _F, eq_b: _F, ineq_a: _F, ineq_b: _F,
+    mode: str = "free", tol: float = 1e-10, gtol: float = 1e-10, max_iter: int = 100, recover: bool = True,
+    max_restarts: int = 6, coarse: bool = True,
+) -> list[dict]: ...
+def damped_step(
+    pre_points: _F, targets: _F, net: DepthNet, x: _F, lower: _F, upper: _F, eq_a: _F, eq_b: _F, ineq_a: _F, ineq_b: _F,
+    lam: float,
+) -> dict: ...
 
 class LaserPlane:
     def __init__(self, center: _F, direction: _F) -> None: ...
@@ -57,3 +71,24 @@ def depth_of_cut(post_points: _F, plane_point: _F, plane_normal: _F, direction: 
 def rasterize(
     points: _F, depth: _F, triangles: npt.NDArray[np.int64], origin: _F, step: float, rows: int, cols: int, fill: float
 ) -> _F: ...
+
+def surface_paths(
+    cost: npt.NDArray[np.float32],
+    jump_costs: npt.NDArray[np.float32],
+    prior: npt.NDArray[np.float32] | None = None,
+    prior_weight: float = 0.0,
+    prior_rows: float = 1.0,
+    parallel: bool = True,
+) -> npt.NDArray[np.int64]: ...
+def surface_cost_stack(
+    images: npt.NDArray[np.float32],
+    pad: npt.NDArray[np.int64],
+    bright_threshold: npt.NDArray[np.float32],
+    floor: npt.NDArray[np.float32],
+    step_weight: float,
+    step_window: int,
+    above_weight: float,
+    above_pixels: float,
+    above_margin: int,
+    parallel: bool = True,
+) -> npt.NDArray[np.float32]: ...
