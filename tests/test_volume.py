@@ -505,5 +505,5 @@ def test_radial_and_cartesian_methods_agree(rng):
 def test_default_tolerance_depends_on_field_kind():
     grid = _sample("paraboloid", 0.4, 0.8, 0.05)
     assert volume_metrics(GOOD, GOOD).tol == 1e-10
-    assert volume_metrics(grid, GOOD).tol == 1e-8
-    assert volume_metrics(grid, GOOD, tol=1e-6).tol == 1e-6
+    assert volume_metrics(grid, GOOD).tol == 1e-6
+    assert volume_metrics(grid, GOOD, tol=1e-8).tol == 1e-8

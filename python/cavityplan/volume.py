@@ -49,8 +49,10 @@ __all__ = [
 #: for radial fields: cheap there (about 100 nodes on the beam axis).
 DEFAULT_TOL = 1e-10
 #: Default when a field is a grid: its own interpolation error (O(step^2)) is far larger,
-#: and the cost is set by the grid lines (a few million nodes for a 0.01 mm grid) anyway.
-DEFAULT_GRID_TOL = 1e-8
+#: and a measured grid's noise around 0 outside the cavity makes a maze of kinks to
+#: resolve (0.02 mm noisy grid vs a network: 1.7 M nodes at 1e-6 with an actual error of
+#: 1.2e-8, 14 M nodes at 1e-8).
+DEFAULT_GRID_TOL = 1e-6
 
 
 class LaserPlane:
@@ -428,7 +430,7 @@ def volume_metrics(
         Radius of the ROI disk centred on the beam axis (mm), > 0.
     tol : float, optional
         Requested error of every integral relative to max(V_pred, V_truth), in [1e-14, 0.1].
-        Default :data:`DEFAULT_TOL` (1e-10), or :data:`DEFAULT_GRID_TOL` (1e-8) when a
+        Default :data:`DEFAULT_TOL` (1e-10), or :data:`DEFAULT_GRID_TOL` (1e-6) when a
         field is a :class:`GridDepth`.
     max_nodes : int
         Work limit (field-pair evaluations). Hitting it returns ``converged=False`` and warns.
