@@ -241,3 +241,34 @@ def test_cost_kernel_matches_numpy_reference(rng):
         _core.surface_cost_stack(sm, pad[:2], thr, floor, 0.5, 8, 1.0, 8.0, 3)
     with pytest.raises(ValueError, match="settings"):
         _core.surface_cost_stack(sm, pad, thr, floor, 1.5, 8, 1.0, 8.0, 3)
+
+
+def test_fixed_pattern_line_is_not_taken_for_the_surface(rng):
+    """A bright horizontal reference-reflection line across every column (in air over a cavity
+    and in tissue elsewhere) must not capture the surface."""
+    cols = 140
+    c = np.arange(cols)
+    s = 40.0 + np.where(np.abs(c - 70) < 35, 40.0 * np.cos((c - 70) / 35 * np.pi / 2) ** 2, 0.0)  # a dent
+    imgs = np.stack([step_image(140, cols, s, rng, noise=5.0) for _ in range(4)])
+    imgs[:, 55:57, :] = 230.0 + rng.normal(0, 3, (4, 2, cols))  # the line, in air over the dent
+    r = detect_surfaces(np.clip(imgs, 0, 255))
+    assert np.nanmedian(np.abs(r - s)) < 0.5
+    assert np.nanpercentile(np.abs(r - s), 95) < 2.0
+    # with the suppression off the dent is lost under the line
+    off = detect_surfaces(np.clip(imgs, 0, 255), fixed_pattern=False)
+    assert np.nanpercentile(np.abs(off - s), 95) > 10
+
+
+def test_specular_echo_is_located_at_its_peak(rng):
+    """A thin echo (PSF-wide peak) on the surface: the interface is the echo's centre, not the
+    steepest rise on its leading tail; a plain step keeps the steepest rise."""
+    rows, cols = 120, 100
+    s = 50.3 + 0.05 * np.arange(cols)
+    r_ = np.arange(rows)[:, None]
+    echo = 200.0 * np.exp(-0.5 * ((r_ - s[None, :]) / 1.6) ** 2)
+    bulk = 90.0 * (r_ > s[None, :])
+    img = np.clip(10 + np.maximum(echo, bulk) + rng.normal(0, 2, (rows, cols)), 0, 255).astype(np.float32)
+    r = detect_surface(img)
+    assert np.nanmedian(np.abs(r - s)) < 0.3
+    edge = detect_surface(img, echo_window=0)
+    assert np.nanmedian(s - edge) > 1.0  # the steepest rise lies above the centre

@@ -84,13 +84,15 @@ def score_real(root, methods=METHODS, offset_px: float = DELINEATION_OFFSET_PX) 
     return out
 
 
-def score_simulated(out_dir, quick: bool = True, methods=METHODS) -> dict:
+def score_simulated(out_dir, quick: bool = True, methods=METHODS, models=None) -> dict:
     """Surface height error (um) vs the simulator's true post-ablation surface, per model and method.
 
     Uses ``cavityplan.simulate.simulate_dataset(out_dir, quick=quick)`` and
     ``cavityplan.simulate.read_truth(scan).post_surface_z(x, y)``. Errors are taken on the
     reconstructed height map (after outlier removal and smoothing) wherever both are finite.
-    Returns ``{model: {method: {"median_um", "p95_um", "coverage"}}}``.
+    Returns ``{model: {method: {"median_um", "p95_um", "coverage", "gentle_median_um",
+    "gentle_p95_um", "gentle_share"}}}``; "gentle" = cells where the true surface slopes less than
+    20 degrees (the steep cavity walls are the rest).
     """
     from .. import simulate  # the simulator's package (another stage of the pipeline)
     from .io import read_dataset
@@ -98,12 +100,12 @@ def score_simulated(out_dir, quick: bool = True, methods=METHODS) -> dict:
 
     out_dir = Path(out_dir)
     if not (out_dir / "dataset.json").exists():
-        simulate.simulate_dataset(out_dir, quick=quick)
+        simulate.simulate_dataset(out_dir, quick=quick, models=models, progress=False)
     ds = read_dataset(out_dir)
     res: dict = {}
     for model in ds.models:
         for m in methods:
-            errs, cov = [], []
+            errs, cov, flat = [], [], []
             for cav in ds.by_model(model):
                 scan = read_scan(cav.path)
                 rec = reconstruct(scan, m)
@@ -111,10 +113,22 @@ def score_simulated(out_dir, quick: bool = True, methods=METHODS) -> dict:
                 xx, yy = np.meshgrid(rec.x, rec.y)
                 zt = np.asarray(truth.post_surface_z(xx, yy), dtype=np.float64)
                 ok = np.isfinite(rec.height_map) & np.isfinite(zt)
-                errs.append(np.abs(rec.height_map[ok] - zt[ok]) * 1000.0)
+                err = np.abs(rec.height_map - zt) * 1000.0
+                errs.append(err[ok])
                 cov.append(ok.mean())
+                gy, gx = np.gradient(np.where(np.isfinite(zt), zt, 0.0), rec.y, rec.x)
+                gentle = ok & (np.degrees(np.arctan(np.hypot(gx, gy))) < 20.0)
+                flat.append(err[gentle])
             e = np.concatenate(errs)
-            res.setdefault(model, {})[m] = {"median_um": float(np.median(e)), "p95_um": float(np.percentile(e, 95)), "coverage": float(np.mean(cov))}
+            f = np.concatenate(flat)
+            res.setdefault(model, {})[m] = {
+                "median_um": float(np.median(e)),
+                "p95_um": float(np.percentile(e, 95)),
+                "coverage": float(np.mean(cov)),
+                "gentle_median_um": float(np.median(f)) if f.size else float("nan"),
+                "gentle_p95_um": float(np.percentile(f, 95)) if f.size else float("nan"),
+                "gentle_share": f.size / max(e.size, 1),
+            }
     return res
 
 
@@ -145,6 +159,9 @@ def main(argv=None) -> int:
     print(f"{'model':<16}" + "".join(f"{m + ' med um':>16}{m + ' p95 um':>16}" for m in METHODS))
     for model, r_ in res.items():
         print(f"{model:<16}" + "".join(f"{r_[m]['median_um']:>16.2f}{r_[m]['p95_um']:>16.2f}" for m in METHODS))
+    print("slopes under 20 deg only:")
+    for model, r_ in res.items():
+        print(f"{model:<16}" + "".join(f"{r_[m]['gentle_median_um']:>16.2f}{r_[m]['gentle_p95_um']:>16.2f}" for m in METHODS) + f"   ({100 * r_[METHODS[0]]['gentle_share']:.0f} % of cells)")
     return 0
 
 

@@ -23,8 +23,9 @@ air-to-tissue step lies at r (pixel centres at integers).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
+import cv2
 import numpy as np
 
 from .denoise import (
@@ -74,6 +75,23 @@ class RobustOptions:
         surfaces, saturating at ``prior_rows`` rows away.
     prior_bscans : int
         Half-width (in B-scans) of that median.
+    echo_window, echo_drop : int, float
+        Surface echo: if the lightly smoothed intensity peaks within ``echo_window`` rows below
+        the steepest rise and then falls by more than ``echo_drop`` of its rise, the column shows
+        a thin specular echo, which an OCT images as its axial PSF centred on the interface; the
+        surface is then the echo's (sub-pixel) peak. Otherwise (a plain step into bulk tissue)
+        it is the steepest rise. In log-scaled images the steepest rise of an echo lies on its
+        leading tail, rows above the interface. ``echo_window = 0`` turns this off.
+    linearize_db : float
+        If > 0, the sub-pixel step and the echo test work on intensities linearised from a
+        log display spanning this many dB over ``full_scale`` (0 = on the image as it is).
+    full_scale : float
+        Set from :func:`detect_surfaces`' ``full_scale``.
+    fixed_pattern : bool
+        Suppress fixed-pattern horizontal lines (reference reflections): rows that form a thin
+        bright ridge in at least 90 % of the columns are replaced by interpolation from the rows
+        beside them before anything else. (A perfectly flat, untilted surface echo would be
+        taken for one; its bulk onset still marks the surface.)
     """
 
     sigma_rows: float = 1.5
@@ -89,6 +107,12 @@ class RobustOptions:
     prior_weight: float = 0.3
     prior_rows: float = 10.0
     prior_bscans: int = 2
+    echo_window: int = 4
+    echo_drop: float = 0.25
+    echo_sigma_rows: float = 0.0
+    fixed_pattern: bool = True
+    linearize_db: float = 0.0
+    full_scale: float = 255.0
 
     def __post_init__(self):
         for f in ("sigma_rows", "sigma_cols", "refine_sigma_cols", "above_pixels", "prior_rows"):
@@ -99,6 +123,8 @@ class RobustOptions:
                 raise ValueError(f"{f}: must be >= 0, got {getattr(self, f)}")
         if not 0 <= self.step_weight <= 1 or self.step_window < 1:
             raise ValueError(f"step_weight, step_window: need 0 <= weight <= 1 and window >= 1, got {self.step_weight}, {self.step_window}")
+        if self.echo_window < 0 or not 0 < self.echo_drop < 1:
+            raise ValueError(f"echo_window, echo_drop: need window >= 0 and 0 < drop < 1, got {self.echo_window}, {self.echo_drop}")
         if self.above_margin < 0 or self.prior_bscans < 0:
             raise ValueError("above_margin, prior_bscans: must be >= 0")
         jc = tuple((int(j), float(c)) for j, c in self.jump_costs)
@@ -141,6 +167,7 @@ class _Prepared:
     grad: np.ndarray  # (B, R, C) axial gradient of the lightly smoothed image (for refinement)
     base: np.ndarray  # (B, R, C) cost without the B-scan prior
     noise: np.ndarray  # (B,) robust noise of that gradient per image
+    fine: np.ndarray  # (B, R, C) the lightly smoothed image itself
 
 
 def _otsu_batch(s: np.ndarray, valid_from: np.ndarray) -> np.ndarray:
@@ -185,16 +212,82 @@ def _mad_noise(img: np.ndarray) -> np.ndarray:
     return np.maximum(np.maximum(mad, 1e-3 * span), 1e-12).astype(np.float64)
 
 
+def _fixed_pattern_rows(stack: np.ndarray, frac: float = 0.9, gaps=(3, 5, 8)) -> np.ndarray:
+    """Rows of fixed-pattern horizontal lines, sorted (empty if none).
+
+    A row is a line candidate when, in at least ``frac`` of the columns of the median B-scan, it
+    is brighter by 3 robust noise units than the rows ``g`` above and ``g`` below it, for one of
+    the ``gaps`` g (a log display widens a thin reflection). A flat, untilted surface echo passes
+    that test too; it is told apart because it always has air above it and tissue below it,
+    whereas a line crosses the surface: in at least 10 % of the columns it has tissue-bright
+    pixels above or air-dark ones below. Hits are widened by g // 2 rows on both sides.
+    """
+    b, r, c = stack.shape
+    # A sample of B-scans and columns is plenty to find a line that spans all of them.
+    sub = stack[np.unique(np.linspace(0, b - 1, min(b, 15)).astype(int))][:, :, :: max(1, c // 128)]
+    d = np.abs(np.diff(sub[:, :, ::2], axis=1))
+    noise = 1.4826 * float(np.median(d)) / np.sqrt(2) + 1e-6 * float(sub.max() - sub.min() + 1)
+    thr = float(np.median(_otsu_batch(sub, np.zeros(sub.shape[0], dtype=np.int64))))
+    rows = []
+    for gap in gaps:
+        if r < 2 * gap + 1:
+            continue
+        mid = sub[:, gap:-gap]
+        above, below = sub[:, : -2 * gap], sub[:, 2 * gap :]
+        ridge = (mid > above + 3 * noise) & (mid > below + 3 * noise)
+        share = np.median(ridge.mean(axis=2), axis=0)  # per row, median over B-scans
+        crosses = np.median(((above > thr) | (below < thr)).mean(axis=2), axis=0)
+        hit = np.nonzero((share >= frac) & (crosses >= 0.1))[0] + gap
+        w = gap // 2
+        for h in hit:
+            rows.extend(range(max(0, h - w), min(r, h + w + 1)))
+    return np.unique(np.asarray(rows, dtype=np.int64))
+
+
+def _inpaint_rows(img: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Replaces the given rows by linear interpolation (per column) between the nearest kept rows."""
+    out = img.copy()
+    keep = np.ones(img.shape[0], dtype=bool)
+    keep[rows] = False
+    kr = np.nonzero(keep)[0]
+    if kr.size < 2:
+        return out
+    for rr in rows:
+        lo = kr[kr < rr]
+        hi = kr[kr > rr]
+        if lo.size and hi.size:
+            a, b_ = lo[-1], hi[0]
+            t = (rr - a) / (b_ - a)
+            out[rr] = (1 - t) * img[a] + t * img[b_]
+        else:
+            out[rr] = img[lo[-1]] if lo.size else img[hi[0]]
+    return out
+
+
+def _linear(img: np.ndarray, opt: RobustOptions) -> np.ndarray:
+    if opt.linearize_db <= 0:
+        return img
+    alpha = opt.linearize_db * np.log(10.0) / 10.0
+    return np.exp(alpha * (img / np.float32(opt.full_scale) - 1.0)).astype(np.float32)
+
+
 def _smooth(stack: np.ndarray, opt: RobustOptions, denoised: bool):
     """Padding-filled images smoothed for the cost (sm) and for the sub-pixel step (fine)."""
     b = stack.shape[0]
     sm = np.empty_like(stack)
     fine = np.empty_like(stack)
     pad = np.zeros(b, dtype=np.int64)
+    lines = _fixed_pattern_rows(stack) if opt.fixed_pattern else np.zeros(0, dtype=np.int64)
+    blur = dict(borderType=cv2.BORDER_REPLICATE)
     for i in range(b):
-        img, pad[i] = fill_padding(stack[i])
-        sm[i] = img if denoised else gaussian(img, opt.sigma_rows, opt.sigma_cols)
-        fine[i] = img if denoised else gaussian(img, opt.sigma_rows, opt.refine_sigma_cols)
+        img = stack[i]
+        if not img[0].any():  # only a zero top row can start a padding band
+            img, pad[i] = fill_padding(img)
+        if lines.size:
+            img = _inpaint_rows(img, lines)
+        sm[i] = img if denoised else cv2.GaussianBlur(img, (0, 0), sigmaX=opt.sigma_cols, sigmaY=opt.sigma_rows, **blur)
+        lin = _linear(img, opt)
+        fine[i] = lin if denoised else cv2.GaussianBlur(lin, (0, 0), sigmaX=opt.refine_sigma_cols, sigmaY=opt.sigma_rows, **blur)
     return sm, fine, pad
 
 
@@ -212,7 +305,7 @@ def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared
     fgrad = np.zeros_like(fine)
     np.subtract(fine[:, 2:], fine[:, :-2], out=fgrad[:, 1:-1])
     fgrad *= 0.5
-    return _Prepared(fgrad, base, _mad_noise(fine))
+    return _Prepared(fgrad, base, _mad_noise(fine), fine)
 
 
 def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: float) -> np.ndarray:
@@ -262,7 +355,47 @@ def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progres
         # Continuity across B-scans: redo the search pulled towards the neighbours' surfaces.
         prior = _neighbour_median(rows, opt.prior_bscans)
         rows = _refine(prep.grad, _paths(prep.base, opt, prior), prep.noise, opt.min_snr)
+    if opt.echo_window > 0:
+        if opt.echo_sigma_rows > 0 and not denoised:
+            echo_img = np.stack([gaussian(_linear(fill_padding(im)[0], opt), opt.echo_sigma_rows, opt.refine_sigma_cols) for im in stack])
+        else:
+            echo_img = prep.fine
+        rows = _echo_peak(echo_img, rows, opt.echo_window, opt.echo_drop)
     return rows
+
+
+def _echo_peak(fine: np.ndarray, edge: np.ndarray, window: int, drop: float) -> np.ndarray:
+    """Moves each edge row to the peak of a thin surface echo just below it, where there is one."""
+    b, r, c = fine.shape
+    ok = np.isfinite(edge)
+    e0 = np.where(ok, np.round(edge), 0).astype(np.int64)
+    bi = np.arange(b)[:, None, None]
+    ci = np.arange(c)[None, :, None]
+    offs = np.arange(0, window + 1)
+    win = np.clip(e0[:, :, None] + offs, 0, r - 1)  # (B, C, W+1)
+    vals = fine[bi, win, ci]
+    k = np.argmax(vals, axis=2)
+    pk = np.take_along_axis(win, k[:, :, None], axis=2)[:, :, 0]
+    ipk = np.take_along_axis(vals, k[:, :, None], axis=2)[:, :, 0]
+    bg = fine[bi[:, :, 0], np.clip(e0 - 3, 0, r - 1), ci[:, :, 0]]
+    after_rows = np.clip(pk[:, :, None] + np.arange(1, window + 2), 0, r - 1)
+    after = fine[bi, after_rows, ci].min(axis=2)
+    interior = (k < window) & (pk > 0) & (pk < r - 1)
+    echo = ok & interior & (ipk - after > drop * np.maximum(ipk - bg, 1e-12)) & (ipk > bg)
+    # A real echo runs along the surface; a speckle grain just under a plain step does not:
+    # keep the columns where most of the 9 neighbouring columns see an echo too.
+    from scipy.ndimage import uniform_filter1d
+
+    echo &= uniform_filter1d(echo.astype(np.float32), 9, axis=1, mode="nearest") > 0.5
+    bi2 = bi[:, :, 0]
+    ci2 = ci[:, :, 0]
+    pkc = np.clip(pk, 1, r - 2)
+    gm, g0, gp = fine[bi2, pkc - 1, ci2], fine[bi2, pkc, ci2], fine[bi2, pkc + 1, ci2]
+    den = gm - 2.0 * g0 + gp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(den < 0, 0.5 * (gm - gp) / den, 0.0)
+    peak = pkc + np.clip(off, -0.5, 0.5)
+    return np.where(echo, peak, edge)
 
 
 def _prepare_progress(stack, opt, denoised, progress):
@@ -280,6 +413,7 @@ def _prepare_progress(stack, opt, denoised, progress):
         np.concatenate([p.grad for p in parts]),
         np.concatenate([p.base for p in parts]),
         np.concatenate([p.noise for p in parts]),
+        np.concatenate([p.fine for p in parts]),
     )
 
 
@@ -364,7 +498,8 @@ def detect_surfaces(images, method: str = "robust", *, denoised: bool = False, f
     if method == "argmax":
         return _argmax_stack(stack, denoised, options, full_scale, progress)
     if method == "robust":
-        return _robust_stack(stack, _options(options), denoised, progress).astype(np.float64)
+        opt = replace(_options(options), full_scale=float(full_scale))
+        return _robust_stack(stack, opt, denoised, progress).astype(np.float64)
     raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
 
 
