@@ -507,3 +507,132 @@ def test_attenuation_below_the_surface_is_compressed_by_the_index(quick):
         expect = -10 * np.log10(np.e) * 2 * mu * meta.axial_spacing_mm / meta.refractive_index
         assert slope == pytest.approx(expect, rel=0.12), (slope, expect)
         assert abs(slope - expect * meta.refractive_index) > 0.5 * abs(expect) * (meta.refractive_index - 1)
+
+
+def test_every_model_fits_the_scan_window_on_curved_surfaces():
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.4)
+    kinds = set()
+    for name in MODELS:
+        for i in range(1, 7):
+            sim = simulate_cavity(name, i, seed=1, surface="curved", settings=s)
+            kinds.add(sim.truth.pre_surface.description["shape"])
+            assert DEPTH_RANGE_MM[0] - 0.05 <= sim.info["max_depth_mm"] <= DEPTH_RANGE_MM[1]
+    assert kinds == {"dome", "bowl", "cylinder", "wave"}
+
+
+# ----------------------------------------------------------------------------- image formation
+
+
+def _render(slope, *, rows=256, surface_row=60.0, ablated=False, seed=0, **kw):
+    from cavityplan.simulate.render import OctSettings, render_bscan
+
+    cols = 400
+    o = kw.pop("oct", OctSettings())
+    img, sat = render_bscan(
+        np.random.default_rng(seed),
+        np.full(cols, surface_row),
+        np.full(cols, slope),
+        np.full(cols, ablated),
+        rows=rows,
+        axial_spacing_mm=0.0035,
+        lateral_spacing_mm=0.01,
+        refractive_index=1.35,
+        attenuation_per_mm=4.7,
+        oct=o,
+        **kw,
+    )
+    db = img.astype(np.float64) / 65535 * (o.display_hi_db - o.display_lo_db) + o.display_lo_db
+    return db, sat, o
+
+
+def test_image_formation_air_surface_bulk_and_walls():
+    flat, _, o = _render(0.0)
+    # Dark air above the surface: only the noise floor (exponential intensity of mean 1 = 0 dB),
+    # displayed clipped at display_lo_db.
+    x = np.random.default_rng(5).exponential(1.0, 1_000_000)
+    expect = np.mean(np.maximum(10 * np.log10(x), o.display_lo_db))
+    assert np.mean(flat[:50]) == pytest.approx(expect, abs=0.1)
+    # Bright surface, well above the bulk just below it, itself well above the noise.
+    surf = np.mean(flat[59:62].max(axis=0))
+    bulk = np.mean(flat[70:80])
+    assert surf > bulk + 12 and bulk > np.mean(flat[:50]) + 20
+    # The surface response weakens as the wall steepens (specular lobe + axial smear).
+    peaks = [np.mean(_render(np.tan(np.radians(a)))[0][50:72].max(axis=0)) for a in (0, 10, 20, 40, 60)]
+    assert all(a > b for a, b in zip(peaks, peaks[1:])), peaks
+    assert peaks[0] - peaks[-1] > 12
+    # Fully developed speckle in the bulk: intensity contrast std/mean ~ 1 (exponential).
+    lin = 10 ** (flat[75:80] / 10)
+    c = np.std(lin, axis=1) / np.mean(lin, axis=1)
+    assert np.all((0.8 < c) & (c < 1.2)), c
+
+
+def test_image_formation_rolloff_and_artefacts():
+    from cavityplan.simulate.render import OctSettings
+
+    # Same tissue, surface deeper in the window: the bulk just below is dimmer by the roll-off.
+    o = OctSettings()
+    a, _, _ = _render(0.0, rows=512, surface_row=60.0)
+    b, _, _ = _render(0.0, rows=512, surface_row=400.0)
+    za, zb = (60 * 0.0035 + o.zero_delay_mm) / o.rolloff_6db_mm, (400 * 0.0035 + o.zero_delay_mm) / o.rolloff_6db_mm
+    expect = 10 * np.log10(np.e) * np.log(4.0) * (zb**2 - za**2)
+    got = np.mean(a[70:80]) - np.mean(b[410:420])
+    assert got == pytest.approx(expect, abs=0.5)
+    # A reference line at its row, across all columns; a saturated column group from top to bottom.
+    img, sat, _ = _render(0.0, reference_row=30.0, saturate=True)
+    assert np.all(img[30] > np.mean(img[:25]) + 25)
+    assert 1 <= len(sat) <= 3
+    assert np.all(img[:, sat][:50] > 40)
+
+
+def test_no_hidden_air_pockets_so_one_interface_per_column_is_exact():
+    """Along every column the removed region is one interval from the top: no overhang hides a
+    second air-tissue interface (the renderer draws one interface per A-scan)."""
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.2)
+    for name in ("agar-0.5-high", "agar-2.5-high", "agar-1.5-low"):
+        for i in (1, 6):
+            for surface in ("plane", "curved"):
+                t = simulate_cavity(name, i, settings=s, surface=surface).truth
+                v = t.incident_vector
+                X, Y = np.meshgrid(t.grid_x[::2], t.grid_y[::4])
+                X, Y = X.ravel(), Y.ravel()
+                ts = np.arange(0.0, t.depth_map.max() + 0.01, 0.002)
+                pos = np.stack([t.depth_at(X - tk * v[0], Y - tk * v[1]) - tk > 0 for tk in ts])
+                rises = np.sum(~pos[:-1] & pos[1:], axis=0)
+                assert np.all(rises == 0), (name, i, surface, int(np.sum(rises > 0)))
+
+
+def test_failed_run_leaves_nothing_half_written(tmp_path):
+    # 170 rows x 7 um hold the shallow model's cavities but not the deep one's.
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.4, rows=170)
+    out = tmp_path / "ds"
+    for workers in (1, 2):
+        with pytest.raises(ValueError, match="ScanSettings.rows"):
+            simulate_dataset(out, models=["agar-2.5-low", "agar-0.5-high"], settings=s, workers=workers, progress=False)
+        assert out.is_dir() and not any(out.iterdir())
+
+
+def test_cavities_are_not_the_fitted_model_family():
+    """An SLP fitted to the true (s, d) of cavities 1, 3, 5 leaves a real error on 2, 4, 6:
+    the simulator is not a tansig of s (and not radially symmetric), yet the error is of
+    the paper's order (tens of um), so the data-driven method is tested, not flattered."""
+    from cavityplan.fitting import fit_depth_model
+
+    s = replace(QUICK_SETTINGS, bscan_spacing_mm=0.4)
+    rng = np.random.default_rng(0)
+    ts, td, test = [], [], []
+    for i in range(1, 7):
+        t = simulate_cavity("agar-0.5-mid", i, settings=s).truth
+        w = t.pre_points() - t.center
+        v = t.incident_vector
+        sd = np.linalg.norm(w - np.outer(w @ v, v), axis=1)
+        d = t.depth_map.ravel()
+        keep = sd < 1.0
+        if i % 2:
+            k = rng.choice(np.count_nonzero(keep), 660, replace=False)
+            ts.append(sd[keep][k])
+            td.append(d[keep][k])
+        else:
+            test.append((sd[keep], d[keep]))
+    m = fit_depth_model(np.concatenate(ts), np.concatenate(td), 1, seed=0)
+    rmse = np.sqrt(np.mean(np.concatenate([m(a) - b for a, b in test]) ** 2))
+    assert 0.008 < rmse < 0.08, rmse

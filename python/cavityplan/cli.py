@@ -24,6 +24,24 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    """Simulate (unless --data), reconstruct, fit, Table I, Table II, figures."""
+    from .experiments.reproduce import print_summary, reproduce
+
+    record = reproduce(
+        args.out,
+        args.data,
+        quick=args.quick,
+        overwrite=args.overwrite,
+        seed=args.seed,
+        method=args.method,
+        table2=not args.no_table2,
+        progress=not args.no_progress,
+    )
+    print_summary(record, args.out)
+    return 0
+
+
 def _reconstruct(args: argparse.Namespace) -> int:
     """Reconstructs one OCT scan: surface cloud, height map, cavity mask, preview."""
     import json
@@ -92,6 +110,20 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="predict one cavity with a built-in model")
     d.set_defaults(func=_demo)
+    rp = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's Tables I and II end to end (simulates the default dataset unless --data)",
+        description=_reproduce.__doc__,
+    )
+    rp.add_argument("--data", metavar="DATASET", help="dataset folder with dataset.json (default: simulate one into DIR/dataset)")
+    rp.add_argument("--out", metavar="DIR", default="reproduce", help="output folder (default: ./reproduce); must be new or empty")
+    rp.add_argument("--quick", action="store_true", help="simulate the small quick dataset (about a minute in all)")
+    rp.add_argument("--overwrite", action="store_true", help="replace the outputs of a previous reproduce run in DIR")
+    rp.add_argument("--seed", type=int, default=0, help="seed of the simulation, sampling, fits and planner protocol")
+    rp.add_argument("--method", choices=["robust", "argmax"], default="robust", help="OCT surface detector: robust (default) or argmax (the paper's)")
+    rp.add_argument("--no-table2", action="store_true", help="skip the planner experiment")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rp.set_defaults(func=_reproduce)
     r = sub.add_parser("reconstruct", help="OCT scan -> surface point cloud, height map, segmented cavity")
     r.add_argument("scan", help="scan folder (or its scan.json), see shared/spec/oct-scan-format.md")
     r.add_argument("-o", "--output", required=True, help="output folder (created; existing outputs are kept unless --overwrite)")
