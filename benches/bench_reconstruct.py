@@ -20,13 +20,14 @@ from cavityplan.oct._synthetic import synthetic_stack
 
 
 def best_of(fn, repeat):
-    ts = []
-    out = None
+    best, out = float("inf"), None
     for _ in range(repeat):
         t = time.perf_counter()
-        out = fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts), out
+        o = fn()
+        dt = time.perf_counter() - t
+        if dt < best:
+            best, out = dt, o
+    return best, out
 
 
 def main() -> None:
@@ -47,7 +48,8 @@ def main() -> None:
     )
     scan = Scan(images=d["images"], meta=meta, path=None)
     n_ascans = d["images"].shape[0] * d["images"].shape[2]
-    print(f"stack {d['images'].shape} (B-scans, rows, cols), {os.cpu_count()} cores")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"stack {d['images'].shape} (B-scans, rows, cols), {os.cpu_count()} cores, load average {load:.1f}")
     reconstruct(scan)  # warm-up (imports, first-touch)
     t_rec, rec = best_of(lambda: reconstruct(scan), a.repeat)
     e = np.abs(rec.height_map - d["true_z"]) * 1000
