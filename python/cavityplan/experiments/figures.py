@@ -102,9 +102,9 @@ def planner_figure(model, name: str, records: list, pre_points, path, *, n_cases
     order = np.argsort(pre[band, 0])
     for ax, r in zip(axes[0], recs):
         xs = {k: np.asarray(r[k], float) for k in ("x_gt", "x0", "x")}
-        for key, style, label in (("x_gt", "k.", "target q* = FK(X_gt)"), ("x0", "C1-", "start X0"), ("x", "C2-", "planned X")):
+        for key, style, ms, label in (("x0", "C1o", 3, "start X0"), ("x", "C2o", 5, "planned X"), ("x_gt", "k.", 3, "target q* = FK(X_gt)")):
             q = predict_cavity(pre[band], xs[key][:3], xs[key][3:], model).points[order]
-            ax.plot(q[:, 0], q[:, 2], style, lw=1.5, ms=3, label=label)
+            ax.plot(q[:, 0], q[:, 2], style, ms=ms, mfc="none" if key != "x_gt" else None, label=label)
         ok = "success" if r["success"] else "failure"
         ax.set_title(f"{name}: theta_gt {tuple(r['theta_gt'])}, offset {tuple(r['offset'])} deg, {ok} (|dX| {r['error']:.1e})", fontsize=8)
         ax.set_xlabel("x (mm)")
