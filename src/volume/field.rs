@@ -84,6 +84,26 @@ impl Profile {
     }
 }
 
+/// Radii in (0, r_max) where two radial fields of the same centre cross (sign changes of
+/// D_a - D_b over 256 samples, bisected): with a common centre the crossing curves are
+/// these circles, so they become structural breakpoints of both fields.
+pub fn crossing_radii(a: &RadialField, b: &RadialField, r_max: f64) -> Vec<f64> {
+    let g = |r: f64| a.scale * a.profile.value(r) - b.scale * b.profile.value(r);
+    let m = 256;
+    let mut out = Vec::new();
+    let (mut r0, mut g0) = (0.0, g(0.0));
+    for i in 1..=m {
+        let r1 = r_max * i as f64 / m as f64;
+        let g1 = g(r1);
+        if g0 != 0.0 && g1 != 0.0 && (g0 < 0.0) != (g1 < 0.0) {
+            out.push(bisect(g, r0, g0, r1));
+        }
+        r0 = r1;
+        g0 = g1;
+    }
+    out
+}
+
 fn bisect(f: impl Fn(f64) -> f64, mut a: f64, fa: f64, mut b: f64) -> f64 {
     for _ in 0..200 {
         let m = 0.5 * (a + b);
@@ -263,7 +283,7 @@ pub enum DepthField {
 /// A field with its kink radii worked out for one ROI (see [`DepthField::prepare`]).
 pub(crate) struct Prepared<'a> {
     pub field: &'a DepthField,
-    kinks: Vec<f64>,
+    pub kinks: Vec<f64>,
 }
 
 impl DepthField {

@@ -26,7 +26,8 @@
 //!   ([`Method::Cartesian`]). Where the number of crossings on a line changes between two
 //!   outer nodes (a crossing curve tangent to the lines), the outer piece is split there
 //!   (for radial fields; see [`quad::outer`]), because both rules of a pair can miss that
-//!   (w - w0)^(3/2) singularity alike.
+//!   (w - w0)^(3/2) singularity alike. Two radial fields with the same centre cross on
+//!   circles, found once in r and used as structural breakpoints.
 //!
 //! The tolerance is relative to max(V_pred, V_truth) and applies to all five integrals.
 
@@ -296,8 +297,16 @@ fn cartesian(
     tol: f64,
     budget: &mut Budget,
 ) -> Integrals {
-    let pp = pred.prepare(roi);
-    let pt = truth.prepare(roi);
+    let mut pp = pred.prepare(roi);
+    let mut pt = truth.prepare(roi);
+    if let (DepthField::Radial(a), DepthField::Radial(b)) = (pred, truth) {
+        if a.offset == b.offset {
+            let o = a.offset[0].hypot(a.offset[1]);
+            let rc = field::crossing_radii(a, b, roi + o);
+            pp.kinks.extend_from_slice(&rc);
+            pt.kinks.extend_from_slice(&rc);
+        }
+    }
     // Floor: a pair too small for the pilot to see is integrated to 1e-12 mm mean depth.
     let scale = pilot_scale(pred, truth, roi, budget).max(1e-12 * PI * roi * roi);
     // Inner lines: their errors, integrated over w in [-R, R], stay at 5 % of the target.

@@ -696,6 +696,27 @@ mod tests {
     }
 
     #[test]
+    fn line_finds_two_roots_between_samples() {
+        // max((x - c)^2 - d^2, 0): both kinks fall between two Kronrod nodes, no sign change
+        // among the samples; the near-touch test must split there.
+        let (c, d) = (0.4321, 1e-3);
+        let mut f = |x: f64| ((x - c) * (x - c) - d * d, 1.0);
+        let exact = ((1.0 - c).powi(3) + c.powi(3)) / 3.0 - d * d + 4.0 / 3.0 * d.powi(3);
+        let mut b = Budget {
+            used: 0,
+            max: 100_000,
+        };
+        let r = line(&mut f, &|_| 1.0, &[0.0, 1.0], 0.0, 1e-14, 1e-14, &mut b);
+        assert!(r.converged);
+        assert!(
+            (r.value[0] - exact).abs() < 1e-14,
+            "{} vs {exact}",
+            r.value[0]
+        );
+        assert_eq!(r.roots, 2);
+    }
+
+    #[test]
     fn line_splits_at_the_crossing() {
         // D_pred = x, D_truth = 1 - x on [0, 1]: crossing at 1/2, overlap = 1/4.
         let mut f = |x: f64| (x, 1.0 - x);
