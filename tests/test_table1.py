@@ -174,3 +174,21 @@ def test_figures_render(result, tmp_path):
     p3 = figures.planner_figure(fits["narrow"][1], "narrow", recs, pre, tmp_path / "plan.png")
     for p in (p1, p2, p3):
         assert p.exists() and p.stat().st_size > 10_000
+
+
+def test_a_curved_pre_surface_is_scored_with_the_quadric():
+    # A dome: the measured depths must come from the same local surface as the tuples.
+    model = TRUE["narrow"]
+    n = 45
+    g = 0.04 * np.arange(-n, n + 1)
+    xx, yy = np.meshgrid(g, g)
+    pre = np.column_stack([xx.ravel(), yy.ravel(), -0.06 * (xx.ravel() ** 2 + yy.ravel() ** 2)])
+    v = _beam(0.0, 0.0)
+    cav = predict_cavity(pre, [0, 0, 0], v, model)
+    inside, ring = cav.s < 0.95, np.hypot(pre[:, 0], pre[:, 1]) > 1.2
+    scores = {}
+    for surface in ("plane", "quadric"):
+        proc = process_cavity(cav.points[inside], pre[ring], v, surface=surface, roi_radius=1.0)
+        rec = CavityRecord(model="dome", index=2, path=Path("/x"), incident_vector=v, processed=proc, points=cav.points)
+        scores[surface] = score_test_cavity(model, rec, truth=False)["dice"]
+    assert scores["quadric"] > 0.99 > scores["plane"] + 0.02

@@ -177,7 +177,7 @@ def _metrics_dict(vm) -> dict:
     }
 
 
-def measured_field(post_points, plane_point, plane_normal, center, direction, step: float, half_width: float):
+def measured_field(post_points, plane_point, plane_normal, center, direction, step: float, half_width: float, depth=None):
     """Gridded measured depth field on the laser plane of (center, direction), as a GridDepth.
 
     The same field as :func:`cavityplan.measured_depth_field` (signed depths of cut by
@@ -186,12 +186,13 @@ def measured_field(post_points, plane_point, plane_normal, center, direction, st
     ``step`` over [-half_width, half_width]^2), but the grid nodes are filled triangle by
     triangle (:func:`rasterize_linear`) instead of by ``scipy.interpolate.griddata``,
     whose per-triangle LAPACK solves threaded OpenBLAS makes 10-50x slower on a busy
-    2-core machine. A test checks both agree.
+    2-core machine. A test checks both agree. ``depth`` (N,), if given, replaces the
+    plane's depths of cut (the quadric local surface of a curved pre-surface).
     """
     from .. import GridDepth, laser_plane
     from ..volume import depth_of_cut
 
-    d = depth_of_cut(post_points, plane_point, plane_normal, direction)
+    d = depth_of_cut(post_points, plane_point, plane_normal, direction) if depth is None else np.asarray(depth, float)
     uw = laser_plane(center, direction).to_plane(post_points)
     k0 = math.floor(-half_width / step - 1e-9)
     k1 = math.ceil(half_width / step + 1e-9)
@@ -239,6 +240,13 @@ def rasterize_linear(uw, values, g) -> np.ndarray:
     return out
 
 
+def _signed_depth(pc, points):
+    """Signed depth of cut against the cavity's local surface when it is a quadric, else None (the plane's)."""
+    if pc.surface.quadric is None:
+        return None
+    return pc.surface.ray_parameter(points, pc.direction)
+
+
 def score_test_cavity(model: DepthModel, rec: CavityRecord, *, roi_radius: float = ROI_RADIUS, step: float = FIELD_STEP, truth: bool = True) -> dict:
     """Volumetric scores of the H = 1 prediction for one test cavity.
 
@@ -257,7 +265,7 @@ def score_test_cavity(model: DepthModel, rec: CavityRecord, *, roi_radius: float
     plane = laser_plane(c, v)
     pts = rec.points
     near = np.linalg.norm(plane.to_plane(pts), axis=1) <= roi
-    measured = measured_field(pts[near], pc.surface.point, pc.surface.normal, c, v, step, roi)
+    measured = measured_field(pts[near], pc.surface.point, pc.surface.normal, c, v, step, roi, depth=_signed_depth(pc, pts[near]))
     pred = RadialDepth(model)
     vm = volume_metrics(pred, measured, roi_radius, tol=VOLUME_TOL)
     out = {
@@ -317,7 +325,7 @@ def _score_against_truth(model, rec, *, measured_pts, roi_radius, step) -> dict:
     pred = RadialDepth(model, offset)
     vm = volume_metrics(pred, true_field, roi_radius, tol=VOLUME_TOL)
     near_m = np.linalg.norm(plane.to_plane(measured_pts), axis=1) <= roi
-    meas = measured_field(measured_pts[near_m], pc.surface.point, pc.surface.normal, tc, tv, step, roi)
+    meas = measured_field(measured_pts[near_m], pc.surface.point, pc.surface.normal, tc, tv, step, roi, depth=_signed_depth(pc, measured_pts[near_m]))
     vm_meas = volume_metrics(meas, true_field, roi_radius, tol=VOLUME_TOL)
     return {
         "true_center_mm": tc.tolist(),
