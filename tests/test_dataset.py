@@ -259,3 +259,14 @@ def test_fit_on_a_processed_dataset_recovers_the_depth_model():
     np.testing.assert_allclose(m(grid), MODEL(grid), atol=2e-3)
     with pytest.raises(ValueError, match="at least two cavities"):
         DepthModel.fit(s[idx == 1], d[idx == 1], 1, groups=idx[idx == 1])
+
+
+def test_with_an_roi_a_small_segmented_cavity_still_gives_660_tuples():
+    v = _beam(10)
+    pre, pc, cav, inside = _synthetic(lambda x, y: 0 * x, (0, 0), v, step=0.04)
+    core = cav.s < 0.3  # the segmentation kept only the deepest part
+    out = process_cavity(cav.points[core], pre[~core], v, roi_radius=1.0)
+    assert core.sum() < 660 <= out.points.shape[0] and out.sample.size == 660
+    assert np.all(out.s <= 1.0)
+    with pytest.raises(ValueError, match="roi_radius: only"):
+        process_cavity(cav.points[core], pre[~core][::50], v, roi_radius=0.35)

@@ -334,7 +334,8 @@ def process_cavity(
     Raises
     ------
     ValueError
-        An empty cavity ROI, fewer cavity points than ``n_samples``, bad
+        An empty cavity ROI, fewer cavity points (with ``roi_radius``: points within
+        it) than ``n_samples``, bad
         shapes or non-finite values, a beam pointing out of the tissue or
         parallel to the local surface.
     """
@@ -343,7 +344,7 @@ def process_cavity(
         raise ValueError("cavity_points: empty cavity ROI (0 points)")
     if not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise ValueError(f"n_samples: expected an integer >= 1, got {n_samples!r}")
-    if pts.shape[0] < n_samples:
+    if roi_radius is None and pts.shape[0] < n_samples:
         raise ValueError(f"cavity_points: too few points to sample {n_samples}: got {pts.shape[0]}")
     v = _unit("incident_vector", incident_vector)
     surf = fit_local_surface(surround_points, surface=surface)
