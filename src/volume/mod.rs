@@ -136,11 +136,6 @@ pub struct Integrals {
     pub method: Method,
 }
 
-fn concentric(pred: &DepthField, truth: &DepthField) -> bool {
-    matches!((pred, truth), (DepthField::Radial(p), DepthField::Radial(t))
-        if p.offset == [0.0, 0.0] && t.offset == [0.0, 0.0])
-}
-
 fn check_roi(roi_radius: f64) -> Result<()> {
     check_finite("roi_radius", &[roi_radius])?;
     if roi_radius <= 0.0 {
@@ -165,16 +160,19 @@ pub fn integrate(
         used: 0,
         max: settings.max_nodes,
     };
-    if concentric(pred, truth) {
-        Ok(radial(pred, truth, roi_radius, settings.tol, &mut budget))
-    } else {
-        Ok(cartesian(
+    match (pred, truth) {
+        (DepthField::Radial(p), DepthField::Radial(t))
+            if p.offset == [0.0, 0.0] && t.offset == [0.0, 0.0] =>
+        {
+            Ok(radial(p, t, roi_radius, settings.tol, &mut budget))
+        }
+        _ => Ok(cartesian(
             pred,
             truth,
             roi_radius,
             settings.tol,
             &mut budget,
-        ))
+        )),
     }
 }
 
@@ -235,16 +233,8 @@ pub fn volume_metrics(
     Ok(m)
 }
 
-fn radial(
-    pred: &DepthField,
-    truth: &DepthField,
-    roi: f64,
-    tol: f64,
-    budget: &mut Budget,
-) -> Integrals {
-    let (DepthField::Radial(p), DepthField::Radial(t)) = (pred, truth) else {
-        unreachable!("radial() is only called on two radial fields")
-    };
+/// Both fields radial about the beam axis.
+fn radial(p: &RadialField, t: &RadialField, roi: f64, tol: f64, budget: &mut Budget) -> Integrals {
     let mut breaks = vec![0.0, roi];
     for prof in [&p.profile, &t.profile] {
         // Closed-form rims are known; a network's crossings are found by the sign scan.
