@@ -272,3 +272,48 @@ def test_specular_echo_is_located_at_its_peak(rng):
     assert np.nanmedian(np.abs(r - s)) < 0.3
     edge = detect_surface(img, echo_window=0)
     assert np.nanmedian(s - edge) > 1.0  # the steepest rise lies above the centre
+
+
+def _rendered_stack(seed, dent_rows, reference_row, n=6, rows=200, cols=200):
+    """B-scans from the simulator's image formation: a flat surface at row 40 with a cos^2 dent
+    (deepest in the middle B-scans), optionally a reference-reflection line at a fixed row."""
+    from cavityplan.simulate.render import OctSettings, render_bscan
+
+    rng = np.random.default_rng(seed)
+    c = np.arange(cols)
+    imgs, truth = [], []
+    for b in range(n):
+        depth = dent_rows * (1.0 - abs(b - (n - 1) / 2) / n)
+        s = 40.0 + np.where(np.abs(c - 100) < 50, depth * np.cos((c - 100) / 50 * np.pi / 2) ** 2, 0.0)
+        slope = np.abs(np.gradient(s)) * 0.0035 / 0.01
+        img, _ = render_bscan(
+            rng, s, slope, np.abs(c - 100) < 50, rows=rows, axial_spacing_mm=0.0035, lateral_spacing_mm=0.01,
+            refractive_index=1.35, attenuation_per_mm=4.7, oct=OctSettings(), reference_row=reference_row, full_scale=255,
+        )  # fmt: skip
+        imgs.append(img.astype(np.float32))
+        truth.append(s)
+    return np.stack(imgs), np.stack(truth)
+
+
+def test_reference_line_inside_tissue_crossing_a_cavity_is_suppressed():
+    """A reference line that runs inside the tissue except where it crosses the cavity's air (the
+    case bulk speckle hides from the per-column ridge test) is found from the whole stack and does
+    not capture the cavity floor; a flat surface is not taken for such a line."""
+    from cavityplan.oct.surface import _air_crossing_rows
+
+    imgs, s = _rendered_stack(1, 70.0, 71.3)
+    lines = _air_crossing_rows(imgs)
+    assert lines.size and np.all(np.abs(lines - 71.3) < 4)
+    clean, _ = _rendered_stack(1, 70.0, None)
+    base = np.nanpercentile(np.abs(detect_surfaces(clean) - s), 95)
+    r = detect_surfaces(imgs)
+    e = np.abs(r - s)
+    assert np.isnan(r).mean() < 0.01
+    assert np.nanmedian(e) < 0.5
+    assert np.nanpercentile(e, 95) < base + 1.0
+    off = np.abs(detect_surfaces(imgs, fixed_pattern=False) - s)
+    assert np.nanpercentile(off, 95) > 15  # without suppression the line takes the cavity
+    # A flat, untilted surface (a bright row across every column) and a dented one are not lines.
+    for dent in (0.0, 70.0):
+        plain, _ = _rendered_stack(2, dent, None)
+        assert _air_crossing_rows(plain).size == 0

@@ -244,6 +244,44 @@ def _fixed_pattern_rows(stack: np.ndarray, frac: float = 0.9, gaps=(3, 5, 8)) ->
     return np.unique(np.asarray(rows, dtype=np.int64))
 
 
+def _air_crossing_rows(stack: np.ndarray, bright_frac: float = 0.9, air_frac: float = 0.9, min_air: float = 0.002, gaps=(3, 5, 8)) -> np.ndarray:
+    """Rows of fixed-pattern lines found where they cross air, over the whole stack (sorted).
+
+    A reference reflection lies at the same row in every column of every B-scan, in tissue and
+    in air alike. A row is taken for one when (a) it is tissue-bright (above the stack's Otsu
+    threshold) in at least ``bright_frac`` of all columns of all B-scans, and (b) among the
+    columns where it has air-dark pixels both ``g`` rows above and ``g`` rows below it (3 x 3
+    box mean under the threshold), for one of the ``gaps`` g, it is bright in at least
+    ``air_frac`` of them, and such columns make at least ``min_air`` of all columns. A flat
+    tissue surface passes (a) but not (b): it has air above it and tissue below it, so the
+    columns with air on both sides are those where the row lies in air and is dark. The test
+    catches a line that runs inside tissue except where it crosses a cavity, which the
+    ridge test of :func:`_fixed_pattern_rows` misses (bulk speckle hides the ridge there).
+    Flagged rows are the bright band widened by one row on each side.
+    """
+    b, r, c = stack.shape
+    sub = stack[np.unique(np.linspace(0, b - 1, min(b, 31)).astype(int))][:, :, :: max(1, c // 256)]
+    thr = float(np.median(_otsu_batch(sub, np.zeros(sub.shape[0], dtype=np.int64))))
+    box = np.stack([cv2.blur(im, (3, 3), borderType=cv2.BORDER_REPLICATE) for im in sub])
+    bright = sub > thr  # (B, R, C)
+    dark = box < thr
+    hit = np.zeros(r, dtype=bool)
+    cand = bright.mean(axis=(0, 2)) >= bright_frac
+    for gap in gaps:
+        if r < 2 * gap + 1:
+            continue
+        air = dark[:, : -2 * gap] & dark[:, 2 * gap :]  # rows gap .. r - gap - 1
+        n_air = air.mean(axis=(0, 2))
+        n_both = (air & bright[:, gap:-gap]).mean(axis=(0, 2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(n_air > 0, n_both / n_air, 0.0)
+        ok = (n_air >= min_air) & (share >= air_frac)
+        hit[gap : r - gap] |= ok & cand[gap : r - gap]
+    idx = np.nonzero(hit)[0]
+    rows = {j for h in idx for j in range(max(0, h - 1), min(r, h + 2))}
+    return np.asarray(sorted(rows), dtype=np.int64)
+
+
 def _inpaint_rows(img: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Replaces the given rows by linear interpolation (per column) between the nearest kept rows."""
     out = img.copy()
@@ -277,7 +315,7 @@ def _smooth(stack: np.ndarray, opt: RobustOptions, denoised: bool):
     sm = np.empty_like(stack)
     fine = np.empty_like(stack)
     pad = np.zeros(b, dtype=np.int64)
-    lines = _fixed_pattern_rows(stack) if opt.fixed_pattern else np.zeros(0, dtype=np.int64)
+    lines = np.union1d(_fixed_pattern_rows(stack), _air_crossing_rows(stack)) if opt.fixed_pattern else np.zeros(0, dtype=np.int64)
     blur = dict(borderType=cv2.BORDER_REPLICATE)
     for i in range(b):
         img = stack[i]
