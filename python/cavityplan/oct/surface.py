@@ -244,17 +244,21 @@ def _fixed_pattern_rows(stack: np.ndarray, frac: float = 0.9, gaps=(3, 5, 8)) ->
     return np.unique(np.asarray(rows, dtype=np.int64))
 
 
-def _air_crossing_rows(stack: np.ndarray, bright_frac: float = 0.9, air_frac: float = 0.9, min_air: float = 0.002, gaps=(3, 5, 8)) -> np.ndarray:
+def _air_crossing_rows(stack: np.ndarray, bright_frac: float = 0.9, peak_frac: float = 0.75, air_frac: float = 0.9, min_air: float = 0.002, gaps=(3, 5, 8)) -> np.ndarray:
     """Rows of fixed-pattern lines found where they cross air, over the whole stack (sorted).
 
     A reference reflection lies at the same row in every column of every B-scan, in tissue and
-    in air alike. A row is taken for one when (a) it is tissue-bright (above the stack's Otsu
-    threshold) in at least ``bright_frac`` of all columns of all B-scans, and (b) among the
-    columns where it has air-dark pixels both ``g`` rows above and ``g`` rows below it (3 x 3
-    box mean under the threshold), for one of the ``gaps`` g, it is bright in at least
-    ``air_frac`` of them, and such columns make at least ``min_air`` of all columns. A flat
-    tissue surface passes (a) but not (b): it has air above it and tissue below it, so the
-    columns with air on both sides are those where the row lies in air and is dark. The test
+    in air alike. A row is taken for one when, for one of the ``gaps`` g, (a) it is tissue-bright
+    (above the stack's Otsu threshold) in at least ``bright_frac`` of all columns of all B-scans,
+    (b) it is brighter than the rows g above and g below it (no noise margin, so bulk speckle
+    does not hide it) in at least ``peak_frac`` of them, and (c) among the columns where it has
+    air-dark pixels both g rows above and g rows below it (3 x 3 box mean under the threshold),
+    it is bright in at least ``air_frac``, and such columns make at least ``min_air`` of all
+    columns. A retinal layer passes (a) and (c) where the retina is flat but not (b): its row
+    drifts across the columns (18 real B-scans: at most 0.44 against >= 0.87 for the
+    simulator's lines). A flat tissue surface passes (a) and (b) but not (c): it has air above
+    it and tissue below it, so the columns with air on both sides are those where the row lies
+    in air and is dark. The test
     catches a line that runs inside tissue except where it crosses a cavity, which the
     ridge test of :func:`_fixed_pattern_rows` misses (bulk speckle hides the ridge there).
     Flagged rows are the bright band widened by one row on each side.
@@ -270,13 +274,15 @@ def _air_crossing_rows(stack: np.ndarray, bright_frac: float = 0.9, air_frac: fl
     for gap in gaps:
         if r < 2 * gap + 1:
             continue
+        mid = sub[:, gap:-gap]
+        peak = ((mid > sub[:, : -2 * gap]) & (mid > sub[:, 2 * gap :])).mean(axis=(0, 2)) >= peak_frac
         air = dark[:, : -2 * gap] & dark[:, 2 * gap :]  # rows gap .. r - gap - 1
         n_air = air.mean(axis=(0, 2))
         n_both = (air & bright[:, gap:-gap]).mean(axis=(0, 2))
         with np.errstate(divide="ignore", invalid="ignore"):
             share = np.where(n_air > 0, n_both / n_air, 0.0)
         ok = (n_air >= min_air) & (share >= air_frac)
-        hit[gap : r - gap] |= ok & cand[gap : r - gap]
+        hit[gap : r - gap] |= ok & peak & cand[gap : r - gap]
     idx = np.nonzero(hit)[0]
     rows = {j for h in idx for j in range(max(0, h - 1), min(r, h + 2))}
     return np.asarray(sorted(rows), dtype=np.int64)
