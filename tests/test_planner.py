@@ -365,3 +365,9 @@ def test_deterministic():
 
 def test_depth_model_type_is_used():
     assert isinstance(MODELS["slp_medium_deep"], DepthModel)
+
+
+def test_clarabel_steps_are_used_when_a_bound_binds():
+    # the untilted truth (0, 0, -1) lies on v_z >= -1: some steps must go through the QP
+    s = t2.run_protocol(MODELS["slp_medium_deep"], "paper", seed=0).summary
+    assert s["cases_with_qp"] >= 1 and s["successes"] == 225

@@ -29,7 +29,7 @@ from .model import DepthModel
 __all__ = ["PlanResult", "default_bounds", "plan", "plan_many"]
 
 #: Half-width (mm) of the default box on p_c,x and p_c,y around the surface centre.
-CENTER_HALF_WIDTH = 2.0
+CENTER_HALF_WIDTH = 2.0  # the core's planner::problem::CENTER_HALF_WIDTH
 
 
 class PlanResult(OptimizeResult):
@@ -65,6 +65,9 @@ class PlanResult(OptimizeResult):
         sum |p_k - q*_k|^2, the cost of predicting no crater (the plateau level).
     restarts : int
         Restarts the recovery used.
+    qp_solves : int
+        Step QPs solved by Clarabel (steps whose unconstrained minimiser would have left the
+        feasible set); the other steps needed no QP.
     time_s : float
         Wall time of the solve in the core (s).
     """
@@ -99,7 +102,7 @@ def default_bounds(pre_points) -> tuple[np.ndarray, np.ndarray]:
 
 def _pair(arg, value, default):
     if value is None:
-        return default
+        return np.asarray(default[0]), np.asarray(default[1])
     try:
         lo, hi = value
     except (TypeError, ValueError):
@@ -127,29 +130,41 @@ def _rows(arg, value):
     return a, b
 
 
-def _constraints(pre_points, x0z, center_z, center_bounds, direction_bounds, equality, inequalities):
-    """Bounds (6,) or (N,6) and the equality rows with offsets (k,) or (N,k)."""
-    lo_d, hi_d = default_bounds(pre_points)
-    clo, chi = _pair("center_bounds", center_bounds, (lo_d[:3], hi_d[:3]))
-    dlo, dhi = _pair("direction_bounds", direction_bounds, (lo_d[3:], hi_d[3:]))
-    lower = np.concatenate([clo, dlo])
-    upper = np.concatenate([chi, dhi])
-    ea, eb = _rows("equality", equality)
-    ia, ib = _rows("inequalities", inequalities)
-    zrow = np.array([[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]])
+def _arr(arg, value) -> np.ndarray:
+    """float64 array without copying; shapes and finiteness are checked (naming ``arg``) in the core."""
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{arg}: expected an array of numbers, got {type(value).__name__} ({exc})") from None
+
+
+def _constraint_kwargs(p, center_z, center_bounds, direction_bounds, equality, inequalities) -> dict:
+    """Keyword arguments of ``_core.plan``/``plan_many``; absent pieces stay None (core defaults)."""
+    kw: dict = {}
+    if center_bounds is not None or direction_bounds is not None:
+        if p.ndim == 3:
+            lows, highs = zip(*(default_bounds(pp) for pp in p))
+            lo_d, hi_d = np.array(lows), np.array(highs)
+        else:
+            lo_d, hi_d = default_bounds(p)
+        clo, chi = _pair("center_bounds", center_bounds, (lo_d[..., :3], hi_d[..., :3]))
+        dlo, dhi = _pair("direction_bounds", direction_bounds, (lo_d[..., 3:], hi_d[..., 3:]))
+        shape = np.broadcast_shapes(clo.shape[:-1], dlo.shape[:-1])
+        kw["lower"] = np.concatenate([np.broadcast_to(clo, shape + (3,)), np.broadcast_to(dlo, shape + (3,))], axis=-1)
+        kw["upper"] = np.concatenate([np.broadcast_to(chi, shape + (3,)), np.broadcast_to(dhi, shape + (3,))], axis=-1)
+    if equality is not None:
+        kw["eq_a"], kw["eq_b"] = _rows("equality", equality)
+    if inequalities is not None:
+        kw["ineq_a"], kw["ineq_b"] = _rows("inequalities", inequalities)
     if isinstance(center_z, str):
         if center_z != "free":
             raise ValueError(f'center_z: expected None, a number or "free", got {center_z!r}')
     elif center_z is None:
-        if equality is None:
-            # The paper's A1 X + b1 = 0 with b1 = alpha = the start's p_c,z.
-            x0z = np.atleast_1d(x0z)
-            eb_rows = np.column_stack([np.broadcast_to(eb, (x0z.size, eb.size)), x0z]) if x0z.size > 1 else np.append(eb, x0z)
-            return lower, upper, np.vstack([ea, zrow]), eb_rows, ia, ib
+        # The paper's A1 X + b1 = 0 with b1 = alpha = the start's p_c,z (unless equality is given).
+        kw["fix_z_at_x0"] = equality is None
     else:
-        z = float(as_float_array("center_z", center_z, ndim=0))
-        return lower, upper, np.vstack([ea, zrow]), np.append(eb, z), ia, ib
-    return lower, upper, ea, eb, ia, ib
+        kw["center_z"] = float(as_float_array("center_z", center_z, ndim=0))
+    return kw
 
 
 def plan(
@@ -230,14 +245,10 @@ def plan(
     TypeError
         ``model`` is not a DepthModel.
     """
-    p = as_float_array("pre_points", pre_points, ndim=2, shape=(None, 3))
-    if p.shape[0] == 0:
-        raise ValueError("pre_points: expected (M, 3) with M >= 1, got (0, 3)")
-    t = as_float_array("targets", targets, ndim=2, shape=(p.shape[0], 3))
-    x = as_float_array("x0", x0, ndim=1, shape=(6,))
-    lower, upper, ea, eb, ia, ib = _constraints(p, x[2], center_z, center_bounds, direction_bounds, equality, inequalities)
+    p = _arr("pre_points", pre_points)
+    kw = _constraint_kwargs(p, center_z, center_bounds, direction_bounds, equality, inequalities)
     d = _core.plan(
-        p, t, _model(model)._net, x, lower, upper, ea, eb, ia, ib,
+        p, _arr("targets", targets), _model(model)._net, _arr("x0", x0), **kw,
         mode=mode, tol=float(tol), gtol=float(gtol), max_iter=_count("max_iter", max_iter),
         recover=bool(recover), max_restarts=_count("max_restarts", max_restarts, 0),
         coarse=bool(coarse), trace=bool(trace),
@@ -293,31 +304,12 @@ def plan_many(
     ValueError
         As :func:`plan`, and when the batch sizes of the arguments disagree.
     """
-    p = as_float_array("pre_points", pre_points)
+    p = _arr("pre_points", pre_points)
     if p.ndim not in (2, 3) or p.shape[-1] != 3:
         raise ValueError(f"pre_points: expected (M, 3) or (N, M, 3), got {p.shape}")
-    t = as_float_array("targets", targets)
-    if t.ndim not in (2, 3) or t.shape[-1] != 3 or t.shape[-2] != p.shape[-2]:
-        raise ValueError(f"targets: expected (M, 3) or (N, M, 3) with M = {p.shape[-2]}, got {t.shape}")
-    x = as_float_array("x0", x0)
-    if x.ndim == 1:
-        x = x[None, :]
-    if x.ndim != 2 or x.shape[1] != 6:
-        raise ValueError(f"x0: expected (6,) or (N, 6), got {x.shape}")
-    n = max(x.shape[0], p.shape[0] if p.ndim == 3 else 1, t.shape[0] if t.ndim == 3 else 1)
-    if x.shape[0] == 1 and n > 1:
-        x = np.repeat(x, n, axis=0)
-    if p.ndim == 3 and center_bounds is None:
-        lows, highs = zip(*(default_bounds(pp) for pp in p))
-        lo_d, hi_d = np.array(lows), np.array(highs)
-    else:
-        lo_d, hi_d = default_bounds(p)
-    lower, upper, ea, eb, ia, ib = _constraints(p[0] if p.ndim == 3 else p, x[:, 2], center_z, center_bounds, direction_bounds, equality, inequalities)
-    if p.ndim == 3 and center_bounds is None:
-        lower = np.column_stack([lo_d[:, :3], np.broadcast_to(lower[3:], (lo_d.shape[0], 3))])
-        upper = np.column_stack([hi_d[:, :3], np.broadcast_to(upper[3:], (hi_d.shape[0], 3))])
+    kw = _constraint_kwargs(p, center_z, center_bounds, direction_bounds, equality, inequalities)
     ds = _core.plan_many(
-        p, t, _model(model)._net, x, lower, upper, ea, eb, ia, ib,
+        p, _arr("targets", targets), _model(model)._net, _arr("x0", x0), **kw,
         mode=mode, tol=float(tol), gtol=float(gtol), max_iter=_count("max_iter", max_iter),
         recover=bool(recover), max_restarts=_count("max_restarts", max_restarts, 0),
         coarse=bool(coarse),

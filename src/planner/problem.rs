@@ -177,6 +177,29 @@ impl Constraints {
     }
 }
 
+/// Half-width (mm) of the default box on p_c,x and p_c,y around the surface centre.
+pub const CENTER_HALF_WIDTH: f64 = 2.0;
+
+/// The paper's box: p_c,x and p_c,y within [`CENTER_HALF_WIDTH`] of the surface centre (mean
+/// x, y of the points), p_c,z unbounded, v_c in [-1, 1]^3. Returns (lower, upper).
+pub fn default_box(points: &[[f64; 3]]) -> ([f64; 6], [f64; 6]) {
+    let n = points.len().max(1) as f64;
+    let (sx, sy) = points
+        .iter()
+        .fold((0.0, 0.0), |(a, b), p| (a + p[0], b + p[1]));
+    let (cx, cy) = (sx / n, sy / n);
+    let w = CENTER_HALF_WIDTH;
+    (
+        [cx - w, cy - w, f64::NEG_INFINITY, -1.0, -1.0, -1.0],
+        [cx + w, cy + w, f64::INFINITY, 1.0, 1.0, 1.0],
+    )
+}
+
+/// The row fixing p_c,z = z in the paper's form A1 X + b1 = 0 (A1 = [0 0 -1 0 0 0], b1 = z).
+pub fn fix_z_row(z: f64) -> ([f64; 6], f64) {
+    ([0.0, 0.0, -1.0, 0.0, 0.0, 0.0], z)
+}
+
 /// One planning problem: the surface, the target cavity and the model.
 #[derive(Debug, Clone, Copy)]
 pub struct Problem<'a> {

@@ -25,6 +25,8 @@ pub struct PlanResult {
     pub flat_cost: f64,
     /// Restarts the recovery used (0 when the first run was good).
     pub restarts: usize,
+    /// Step QPs handed to Clarabel (the other steps were unconstrained and feasible).
+    pub qp_solves: usize,
     /// Wall time of the call (s).
     pub time_s: f64,
 }

@@ -20,8 +20,11 @@ const MU_MAX: f64 = 1e16;
 const MU_MIN: f64 = 1e-10;
 /// Coarse stage: used when the cloud has at least this many points ...
 const COARSE_MIN_POINTS: usize = 256;
-/// ... with about this many points off the target crater.
-const COARSE_BACKGROUND: usize = 64;
+/// ... with about this many points of the target crater (displaced by more than 10 % of the
+/// largest displacement) ...
+const COARSE_CRATER: usize = 64;
+/// ... and about this many points off it.
+const COARSE_BACKGROUND: usize = 32;
 
 /// How one local run ended.
 #[derive(Debug, Clone, PartialEq)]
@@ -347,8 +350,8 @@ fn model_terms(ne: &crate::kinematics::NormalEquations, du: &[f64; 6]) -> (f64, 
 /// Points and targets of the coarse stage.
 type Subset = (Vec<[f64; 3]>, Vec<[f64; 3]>);
 
-/// The subsample of the coarse stage: every target point displaced by more than 10 % of the
-/// largest displacement, plus an evenly strided share of the others.
+/// The subsample of the coarse stage: an evenly strided share of the target crater and of the
+/// points off it (about [`COARSE_CRATER`] + [`COARSE_BACKGROUND`] points).
 fn coarse_subset(problem: &Problem) -> Option<Subset> {
     let m = problem.points.len();
     if m < COARSE_MIN_POINTS {
@@ -367,16 +370,18 @@ fn coarse_subset(problem: &Problem) -> Option<Subset> {
         return None;
     }
     let crater = disp.iter().filter(|d| **d > 0.1 * dmax).count();
-    let stride = ((m - crater) / COARSE_BACKGROUND).max(1);
-    let mut pts = Vec::new();
-    let mut tgs = Vec::new();
-    let mut bg = 0usize;
+    let stride_bg = ((m - crater) / COARSE_BACKGROUND).max(1);
+    let stride_cr = (crater / COARSE_CRATER).max(1);
+    let mut pts = Vec::with_capacity(COARSE_CRATER + COARSE_BACKGROUND + 2);
+    let mut tgs = Vec::with_capacity(COARSE_CRATER + COARSE_BACKGROUND + 2);
+    let (mut bg, mut cr) = (0usize, 0usize);
     for k in 0..m {
         let keep = if disp[k] > 0.1 * dmax {
-            true
+            cr += 1;
+            cr.is_multiple_of(stride_cr)
         } else {
             bg += 1;
-            bg.is_multiple_of(stride)
+            bg.is_multiple_of(stride_bg)
         };
         if keep {
             pts.push(problem.points[k]);
@@ -633,6 +638,7 @@ pub fn plan_observed(
         constraint_violation: f64::NAN,
         flat_cost: flat,
         restarts: 0,
+        qp_solves: 0,
         time_s: t0.elapsed().as_secs_f64(),
     };
     if let Some(msg) = cons.contradiction() {
@@ -752,6 +758,7 @@ pub fn plan_observed(
         constraint_violation: cons.violation(&x),
         flat_cost: flat,
         restarts,
+        qp_solves: qp.clarabel_calls,
         time_s: t0.elapsed().as_secs_f64(),
     })
 }

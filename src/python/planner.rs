@@ -4,6 +4,7 @@
 
 use super::convert::{detached, points, to_py, vector};
 use super::depth::PyDepthNet;
+use crate::planner::problem::{default_box, fix_z_row};
 use crate::planner::{self, Constraints, Job, Mode, PlanResult, Problem, Settings};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyReadonlyArrayDyn};
@@ -33,25 +34,6 @@ fn rows6(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 6]>> 
     Ok(out)
 }
 
-/// A 6-vector of bounds: +-inf allowed, NaN rejected.
-fn bounds6(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; 6]> {
-    let v = a.as_array();
-    if v.ndim() != 1 || v.len() != 6 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (6,), got {:?}",
-            v.shape()
-        )));
-    }
-    let mut out = [0.0; 6];
-    for (o, x) in out.iter_mut().zip(v.iter()) {
-        if x.is_nan() {
-            return Err(PyValueError::new_err(format!("{arg}: contains NaN")));
-        }
-        *o = *x;
-    }
-    Ok(out)
-}
-
 fn vecn(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>, n: usize) -> PyResult<Vec<f64>> {
     let v = a.as_array();
     if v.ndim() != 1 || v.len() != n {
@@ -65,24 +47,119 @@ fn vecn(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>, n: usize) -> PyResult<Vec<f6
     Ok(out)
 }
 
+/// The constraint arguments of a call, before they are resolved per problem. Absent bounds
+/// mean the default box around each problem's surface ([`default_box`]); `fix_z_at_x0` adds
+/// p_c,z = x0[2] per problem, `center_z` p_c,z = that value.
+struct Spec {
+    lower: Option<Vec<Vec<f64>>>,
+    upper: Option<Vec<Vec<f64>>>,
+    eq_rows: Vec<[f64; 6]>,
+    eq_b: Vec<Vec<f64>>,
+    ineq: Vec<([f64; 6], f64)>,
+    fix_z_at_x0: bool,
+    center_z: Option<f64>,
+}
+
+type OptArr<'py> = Option<PyReadonlyArrayDyn<'py, f64>>;
+
 #[allow(clippy::too_many_arguments)]
-fn constraints(
-    lower: &PyReadonlyArrayDyn<'_, f64>,
-    upper: &PyReadonlyArrayDyn<'_, f64>,
-    eq_a: &PyReadonlyArrayDyn<'_, f64>,
-    eq_b: &PyReadonlyArrayDyn<'_, f64>,
-    ineq_a: &PyReadonlyArrayDyn<'_, f64>,
-    ineq_b: &PyReadonlyArrayDyn<'_, f64>,
-) -> PyResult<Constraints> {
-    let lo = bounds6("lower", lower)?;
-    let hi = bounds6("upper", upper)?;
-    let ea = rows6("equality", eq_a)?;
-    let eb = vecn("equality", eq_b, ea.len())?;
-    let ia = rows6("inequalities", ineq_a)?;
-    let ib = vecn("inequalities", ineq_b, ia.len())?;
-    let eq: Vec<([f64; 6], f64)> = ea.into_iter().zip(eb).collect();
-    let iq: Vec<([f64; 6], f64)> = ia.into_iter().zip(ib).collect();
-    Constraints::new(lo, hi, &eq, &iq).map_err(to_py)
+fn spec(
+    n: usize,
+    lower: &OptArr,
+    upper: &OptArr,
+    eq_a: &OptArr,
+    eq_b: &OptArr,
+    ineq_a: &OptArr,
+    ineq_b: &OptArr,
+    fix_z_at_x0: bool,
+    center_z: Option<f64>,
+) -> PyResult<Spec> {
+    let lo = match lower {
+        Some(a) => Some(batch_rows("lower", a, 6, n, true)?),
+        None => None,
+    };
+    let hi = match upper {
+        Some(a) => Some(batch_rows("upper", a, 6, n, true)?),
+        None => None,
+    };
+    if lo.is_some() != hi.is_some() {
+        return Err(PyValueError::new_err(
+            "lower, upper: give both bounds or neither (neither = the default box)",
+        ));
+    }
+    let eq_rows = match eq_a {
+        Some(a) => rows6("equality", a)?,
+        None => vec![],
+    };
+    let eq_b = match eq_b {
+        Some(b) => batch_rows("equality", b, eq_rows.len(), n, false)?,
+        None if eq_rows.is_empty() => vec![vec![]],
+        None => {
+            return Err(PyValueError::new_err(
+                "equality: rows given without offsets b1",
+            ))
+        }
+    };
+    let ia = match ineq_a {
+        Some(a) => rows6("inequalities", a)?,
+        None => vec![],
+    };
+    let ib = match ineq_b {
+        Some(b) => vecn("inequalities", b, ia.len())?,
+        None if ia.is_empty() => vec![],
+        None => {
+            return Err(PyValueError::new_err(
+                "inequalities: rows given without offsets b",
+            ))
+        }
+    };
+    if let Some(z) = center_z {
+        if !z.is_finite() {
+            return Err(PyValueError::new_err(format!(
+                "center_z: must be finite, got {z}"
+            )));
+        }
+    }
+    Ok(Spec {
+        lower: lo,
+        upper: hi,
+        eq_rows,
+        eq_b,
+        ineq: ia.into_iter().zip(ib).collect(),
+        fix_z_at_x0,
+        center_z,
+    })
+}
+
+fn row6(r: &[f64]) -> [f64; 6] {
+    [r[0], r[1], r[2], r[3], r[4], r[5]]
+}
+
+impl Spec {
+    /// The constraints of problem i.
+    fn build(&self, i: usize, points: &[[f64; 3]], x0: &[f64; 6]) -> PyResult<Constraints> {
+        let (lo, hi) = match (&self.lower, &self.upper) {
+            (Some(l), Some(h)) => (
+                row6(&l[pick_len(l.len(), i)]),
+                row6(&h[pick_len(h.len(), i)]),
+            ),
+            _ => default_box(points),
+        };
+        let b = &self.eq_b[pick_len(self.eq_b.len(), i)];
+        let mut eq: Vec<([f64; 6], f64)> = self
+            .eq_rows
+            .iter()
+            .copied()
+            .zip(b.iter().copied())
+            .collect();
+        if self.fix_z_at_x0 {
+            eq.push(fix_z_row(x0[2]));
+        }
+        if let Some(z) = self.center_z {
+            eq.push(fix_z_row(z));
+        }
+        Constraints::new(lo, hi, &eq, &self.ineq).map_err(to_py)
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -123,13 +200,16 @@ fn result_dict<'py>(py: Python<'py>, r: &PlanResult) -> PyResult<Bound<'py, PyDi
     d.set_item("constraint_violation", r.constraint_violation)?;
     d.set_item("flat_cost", r.flat_cost)?;
     d.set_item("restarts", r.restarts)?;
+    d.set_item("qp_solves", r.qp_solves)?;
     d.set_item("time_s", r.time_s)?;
     Ok(d)
 }
 
-/// plan(pre_points, targets, net, x0, lower, upper, eq_a, eq_b, ineq_a, ineq_b, ...) -> dict
+/// plan(pre_points, targets, net, x0, lower=None, upper=None, eq_a=None, eq_b=None, ineq_a=None,
+/// ineq_b=None, fix_z_at_x0=False, center_z=None, ...) -> dict
 #[pyfunction]
-#[pyo3(signature = (pre_points, targets, net, x0, lower, upper, eq_a, eq_b, ineq_a, ineq_b,
+#[pyo3(signature = (pre_points, targets, net, x0, lower = None, upper = None, eq_a = None,
+    eq_b = None, ineq_a = None, ineq_b = None, fix_z_at_x0 = false, center_z = None,
     mode = "free", tol = 1e-10, gtol = 1e-10, max_iter = 100, recover = true, max_restarts = 6,
     coarse = true, trace = false))]
 #[allow(clippy::too_many_arguments)]
@@ -139,12 +219,14 @@ fn plan<'py>(
     targets: PyReadonlyArrayDyn<'py, f64>,
     net: &PyDepthNet,
     x0: PyReadonlyArrayDyn<'py, f64>,
-    lower: PyReadonlyArrayDyn<'py, f64>,
-    upper: PyReadonlyArrayDyn<'py, f64>,
-    eq_a: PyReadonlyArrayDyn<'py, f64>,
-    eq_b: PyReadonlyArrayDyn<'py, f64>,
-    ineq_a: PyReadonlyArrayDyn<'py, f64>,
-    ineq_b: PyReadonlyArrayDyn<'py, f64>,
+    lower: OptArr<'py>,
+    upper: OptArr<'py>,
+    eq_a: OptArr<'py>,
+    eq_b: OptArr<'py>,
+    ineq_a: OptArr<'py>,
+    ineq_b: OptArr<'py>,
+    fix_z_at_x0: bool,
+    center_z: Option<f64>,
     mode: &str,
     tol: f64,
     gtol: f64,
@@ -157,7 +239,18 @@ fn plan<'py>(
     let pts = points("pre_points", &pre_points)?;
     let tgs = points("targets", &targets)?;
     let x = vector::<6>("x0", &x0)?;
-    let cons = constraints(&lower, &upper, &eq_a, &eq_b, &ineq_a, &ineq_b)?;
+    let sp = spec(
+        1,
+        &lower,
+        &upper,
+        &eq_a,
+        &eq_b,
+        &ineq_a,
+        &ineq_b,
+        fix_z_at_x0,
+        center_z,
+    )?;
+    let cons = sp.build(0, &pts, &x)?;
     let st = settings(mode, tol, gtol, max_iter, recover, max_restarts, coarse)?;
     let n = &net.inner;
     let (res, iterates) = detached(py, || {
@@ -217,8 +310,10 @@ fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f
 }
 
 /// plan_many(pre_points (M,3)|(N,M,3), targets (M,3)|(N,M,3), net, x0 (6,)|(N,6), ...) -> [dict]
+/// Bounds may be (6,) or (N, 6), equality offsets (k,) or (N, k); the rest is shared.
 #[pyfunction]
-#[pyo3(signature = (pre_points, targets, net, x0, lower, upper, eq_a, eq_b, ineq_a, ineq_b,
+#[pyo3(signature = (pre_points, targets, net, x0, lower = None, upper = None, eq_a = None,
+    eq_b = None, ineq_a = None, ineq_b = None, fix_z_at_x0 = false, center_z = None,
     mode = "free", tol = 1e-10, gtol = 1e-10, max_iter = 100, recover = true, max_restarts = 6,
     coarse = true))]
 #[allow(clippy::too_many_arguments)]
@@ -228,12 +323,14 @@ fn plan_many<'py>(
     targets: PyReadonlyArrayDyn<'py, f64>,
     net: &PyDepthNet,
     x0: PyReadonlyArrayDyn<'py, f64>,
-    lower: PyReadonlyArrayDyn<'py, f64>,
-    upper: PyReadonlyArrayDyn<'py, f64>,
-    eq_a: PyReadonlyArrayDyn<'py, f64>,
-    eq_b: PyReadonlyArrayDyn<'py, f64>,
-    ineq_a: PyReadonlyArrayDyn<'py, f64>,
-    ineq_b: PyReadonlyArrayDyn<'py, f64>,
+    lower: OptArr<'py>,
+    upper: OptArr<'py>,
+    eq_a: OptArr<'py>,
+    eq_b: OptArr<'py>,
+    ineq_a: OptArr<'py>,
+    ineq_b: OptArr<'py>,
+    fix_z_at_x0: bool,
+    center_z: Option<f64>,
     mode: &str,
     tol: f64,
     gtol: f64,
@@ -282,44 +379,35 @@ fn plan_many<'py>(
             )));
         }
     }
-    // Bounds (6,) or (N, 6), equality offsets (k,) or (N, k): one constraint set per job.
-    let lo = batch_rows("lower", &lower, 6, n, true)?;
-    let hi = batch_rows("upper", &upper, 6, n, true)?;
-    let ea = rows6("equality", &eq_a)?;
-    let eb = batch_rows("equality", &eq_b, ea.len(), n, false)?;
-    let ia = rows6("inequalities", &ineq_a)?;
-    let ib = vecn("inequalities", &ineq_b, ia.len())?;
-    let iq: Vec<([f64; 6], f64)> = ia.into_iter().zip(ib).collect();
+    let sp = spec(
+        n,
+        &lower,
+        &upper,
+        &eq_a,
+        &eq_b,
+        &ineq_a,
+        &ineq_b,
+        fix_z_at_x0,
+        center_z,
+    )?;
     let mut cons = Vec::with_capacity(n);
     for i in 0..n {
-        let l = &lo[pick_len(lo.len(), i)];
-        let h = &hi[pick_len(hi.len(), i)];
-        let e = &eb[pick_len(eb.len(), i)];
-        let eq: Vec<([f64; 6], f64)> = ea.iter().copied().zip(e.iter().copied()).collect();
-        let c = Constraints::new(
-            [l[0], l[1], l[2], l[3], l[4], l[5]],
-            [h[0], h[1], h[2], h[3], h[4], h[5]],
-            &eq,
-            &iq,
-        )
-        .map_err(to_py)?;
-        cons.push(c);
+        cons.push(sp.build(i, &ps[pick_len(ps.len(), i)], &xs[pick_len(xs.len(), i)])?);
     }
     let st = settings(mode, tol, gtol, max_iter, recover, max_restarts, coarse)?;
     let net_ref = &net.inner;
-    let pick = pick_len;
     let results = detached(py, || {
         let mut jobs = Vec::with_capacity(n);
         for i in 0..n {
             let problem = Problem::new(
-                &ps[pick(ps.len(), i)],
-                &ts[pick(ts.len(), i)],
+                &ps[pick_len(ps.len(), i)],
+                &ts[pick_len(ts.len(), i)],
                 net_ref,
                 &cons[i],
             )?;
             jobs.push(Job {
                 problem,
-                x0: xs[pick(xs.len(), i)],
+                x0: xs[pick_len(xs.len(), i)],
             });
         }
         planner::plan_many(&jobs, &st)
@@ -393,7 +481,18 @@ fn damped_step<'py>(
     let pts = points("pre_points", &pre_points)?;
     let tgs = points("targets", &targets)?;
     let xv = vector::<6>("x", &x)?;
-    let cons = constraints(&lower, &upper, &eq_a, &eq_b, &ineq_a, &ineq_b)?;
+    let sp = spec(
+        1,
+        &Some(lower),
+        &Some(upper),
+        &Some(eq_a),
+        &Some(eq_b),
+        &Some(ineq_a),
+        &Some(ineq_b),
+        false,
+        None,
+    )?;
+    let cons = sp.build(0, &pts, &xv)?;
     let n = &net.inner;
     let step = detached(py, || {
         let problem = Problem::new(&pts, &tgs, n, &cons)?;
