@@ -15,7 +15,8 @@ imported). The same 225 cases per protocol and model are solved by
 
 Success is judged by |X - X_gt| <= 1e-5, never by the solver's own flag; ``false+`` counts
 cases a solver flagged as successful that are not. Times are medians per solve; ratios are
-peer median / planner median. Cases are interleaved (each case solved by all four in turn).
+peer median / planner median. ``--order blocked`` (default) runs each solver over a
+model's cases in a row; ``--order interleaved`` solves case by case with all four in turn.
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ class Ipopt:
         return np.array(r["x"]).ravel(), bool(ok)
 
 
-def run(models, protocols, seed=0, limit=None):
+def run(models, protocols, seed=0, limit=None, order="blocked"):
     pre = t2.default_surface(seed)
     lo, hi = default_bounds(pre)
     bounds = [(lo[i] if np.isfinite(lo[i]) else None, hi[i] if np.isfinite(hi[i]) else None) for i in range(6)]
@@ -172,18 +173,23 @@ def run(models, protocols, seed=0, limit=None):
                 "SLSQP": lambda t, x, m=model: solve_slsqp(m, pre, t, x, bounds),
                 "IPOPT (GN)": lambda t, x, s=ip: s(t, x, lo, hi),
             }
-            # Interleaved: each case is solved by every solver in turn, so that a changing
-            # machine load hits all of them alike.
             times = {k: [] for k in solvers}
             ok = {k: [] for k in solvers}
             flag = {k: [] for k in solvers}
-            for i in range(len(x0)):
-                for sname, fn in solvers.items():
-                    t0 = time.perf_counter()
-                    xs, f = fn(tg[i], x0[i])
-                    times[sname].append(time.perf_counter() - t0)
-                    ok[sname].append(bool(np.all(np.isfinite(xs)) and np.linalg.norm(xs - x_gt[i]) <= TOL))
-                    flag[sname].append(f)
+
+            if order == "interleaved":
+                # each case solved by every solver in turn: a changing load hits all alike, and
+                # every solve starts with caches the other solvers have just used
+                schedule = [(sname, i) for i in range(len(x0)) for sname in solvers]
+            else:
+                # each solver runs the cases in a row (a planning loop)
+                schedule = [(sname, i) for sname in solvers for i in range(len(x0))]
+            for sname, i in schedule:
+                t0 = time.perf_counter()
+                xs, f = solvers[sname](tg[i], x0[i])
+                times[sname].append(time.perf_counter() - t0)
+                ok[sname].append(bool(np.all(np.isfinite(xs)) and np.linalg.norm(xs - x_gt[i]) <= TOL))
+                flag[sname].append(f)
             for sname in solvers:
                 o, fl = np.array(ok[sname]), np.array(flag[sname])
                 rows.append(
@@ -230,8 +236,13 @@ def main(argv=None):
     ap.add_argument("--protocols", nargs="*", default=["paper", "stress"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="25 cases per protocol and model")
+    ap.add_argument(
+        "--order", choices=["blocked", "interleaved"], default="blocked",
+        help="blocked: each solver runs a model's cases in a row; interleaved: case by case, all solvers in turn",
+    )  # fmt: skip
     args = ap.parse_args(argv)
-    rows = run(args.models, args.protocols, args.seed, limit=25 if args.quick else None)
+    print(f"order: {args.order}; numpy threads pinned to 1")
+    rows = run(args.models, args.protocols, args.seed, limit=25 if args.quick else None, order=args.order)
     report(rows)
 
 

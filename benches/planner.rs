@@ -85,10 +85,9 @@ fn bench(c: &mut Criterion) {
         .collect();
     let st = Settings::default();
     let mut g = c.benchmark_group("planner");
-    // One solve: a tilted truth (15, -15 degrees) from a (-15, 0) degree offset start.
-    let k = 3 * 9 * 5 + 3; // truth (15, -30) degrees, start offset (0, -15) degrees
-    let one = Problem::new(&pts, &targets[k], &n, &cons).expect("problem");
-    let x0 = cs[k].1;
+    // One solve: truth (-30, -30) degrees from a (-15, -15) degree offset start (no QP needed).
+    let one = Problem::new(&pts, &targets[0], &n, &cons).expect("problem");
+    let x0 = cs[0].1;
     g.bench_function("plan_one_paper_case_m660", |b| {
         b.iter(|| planner::plan(black_box(&one), &x0, &st).expect("plan"))
     });
@@ -102,6 +101,15 @@ fn bench(c: &mut Criterion) {
         .collect();
     g.throughput(Throughput::Elements(jobs.len() as u64));
     g.sample_size(20);
+    // All 225 cases one after the other on one thread (includes the QP and restart cases).
+    g.bench_function("plan_225_paper_cases_serial_m660", |b| {
+        b.iter(|| {
+            for j in &jobs {
+                black_box(planner::plan(&j.problem, &j.x0, &st).expect("plan"));
+            }
+        })
+    });
+    // The same 225 cases batched on all cores.
     g.bench_function("plan_many_225_paper_cases_m660", |b| {
         b.iter(|| planner::plan_many(black_box(&jobs), &st))
     });
