@@ -24,14 +24,17 @@ def normal_equations(
     pre_points: _F, targets: _F, center: _F, direction: _F, net: DepthNet, parallel: bool = True
 ) -> tuple[_F, _F, float]: ...
 def plan(
-    pre_points: _F, targets: _F, net: DepthNet, x0: _F, lower: _F, upper: _F, eq_a: _F, eq_b: _F, ineq_a: _F, ineq_b: _F,
-    mode: str = "free", tol: float = 1e-10, gtol: float = 1e-10, max_iter: int = 100, recover: bool = True,
-    max_restarts: int = 6, coarse: bool = True, trace: bool = False,
+    pre_points: _F, targets: _F, net: DepthNet, x0: _F, lower: _F | None = None, upper: _F | None = None,
+    eq_a: _F | None = None, eq_b: _F | None = None, ineq_a: _F | None = None, ineq_b: _F | None = None,
+    fix_z_at_x0: bool = False, center_z: float | None = None, mode: str = "free", tol: float = 1e-10,
+    gtol: float = 1e-10, max_iter: int = 100, recover: bool = True, max_restarts: int = 6, coarse: bool = True,
+    trace: bool = False,
 ) -> dict: ...
 def plan_many(
-    pre_points: _F, targets: _F, net: DepthNet, x0: _F, lower: _F, upper: _F, eq_a: _F, eq_b: _F, ineq_a: _F, ineq_b: _F,
-    mode: str = "free", tol: float = 1e-10, gtol: float = 1e-10, max_iter: int = 100, recover: bool = True,
-    max_restarts: int = 6, coarse: bool = True,
+    pre_points: _F, targets: _F, net: DepthNet, x0: _F, lower: _F | None = None, upper: _F | None = None,
+    eq_a: _F | None = None, eq_b: _F | None = None, ineq_a: _F | None = None, ineq_b: _F | None = None,
+    fix_z_at_x0: bool = False, center_z: float | None = None, mode: str = "free", tol: float = 1e-10,
+    gtol: float = 1e-10, max_iter: int = 100, recover: bool = True, max_restarts: int = 6, coarse: bool = True,
 ) -> list[dict]: ...
 def damped_step(
     pre_points: _F, targets: _F, net: DepthNet, x: _F, lower: _F, upper: _F, eq_a: _F, eq_b: _F, ineq_a: _F, ineq_b: _F,

@@ -22,9 +22,9 @@ const MU_MIN: f64 = 1e-10;
 const COARSE_MIN_POINTS: usize = 256;
 /// ... with about this many points of the target crater (displaced by more than 10 % of the
 /// largest displacement) ...
-const COARSE_CRATER: usize = 40;
+const COARSE_CRATER: usize = 24;
 /// ... and about this many points off it.
-const COARSE_BACKGROUND: usize = 24;
+const COARSE_BACKGROUND: usize = 16;
 
 /// How one local run ended.
 #[derive(Debug, Clone, PartialEq)]
