@@ -94,22 +94,29 @@ fn step_at(
     mu: f64,
     qp: &mut StepQp,
 ) -> std::result::Result<Step, String> {
-    let r = chart.reduced_basis(x);
-    let nz = r.ncols();
-    let jtj = DMatrix::from_fn(6, 6, |i, j| ne.jtj[(i, j)]);
-    let jtr = DVector::from_fn(6, |i, _| ne.jtr[i]);
-    let h0 = r.transpose() * &jtj * &r;
-    let g = r.transpose() * &jtr;
+    // Fixed-size fast path: R is 6 x 6 with zero columns beyond nz, so H0 and g are zero
+    // there; the padded block of H is set to I and the padded part of w stays 0.
+    let (r, nz) = chart.reduced_basis6(x);
+    let h0 = r.transpose() * ne.jtj * r;
+    let g = r.transpose() * ne.jtr;
     let m = cons.ineq_g.len();
-    let gm = DMatrix::from_fn(m, 6, |i, j| cons.ineq_g[i][j]);
-    let a = &gm * &r;
-    let b = DVector::from_fn(m, |i, _| {
-        (cons.ineq_h[i] - dot6(&cons.ineq_g[i], x)).max(0.0)
-    });
-    let near: Vec<usize> = (0..m)
-        .filter(|&i| b[i] <= NEAR_ACTIVE * (1.0 + cons.ineq_h[i].abs()))
+    let slack: Vec<f64> = (0..m)
+        .map(|i| (cons.ineq_h[i] - dot6(&cons.ineq_g[i], x)).max(0.0))
         .collect();
-    let grad_norm = 2.0 * projected_gradient(&g, &a, &near);
+    let near: Vec<usize> = (0..m)
+        .filter(|&i| slack[i] <= NEAR_ACTIVE * (1.0 + cons.ineq_h[i].abs()))
+        .collect();
+    let dyn_a = || {
+        DMatrix::from_fn(m, nz, |i, j| {
+            (0..6).map(|k| cons.ineq_g[i][k] * r[(k, j)]).sum::<f64>()
+        })
+    };
+    let g_dyn = DVector::from_fn(nz, |i, _| g[i]);
+    let grad_norm = if near.is_empty() {
+        2.0 * g.norm()
+    } else {
+        2.0 * projected_gradient(&g_dyn, &dyn_a(), &near)
+    };
     let lam = match lambda {
         Some(l) => l,
         None => {
@@ -117,14 +124,39 @@ fn step_at(
             mu * grad_norm + 1e-14 * dmax.max(1e-300)
         }
     };
-    let mut h = h0.clone();
-    for i in 0..nz {
-        h[(i, i)] += lam;
+    let mut h = h0;
+    for i in 0..6 {
+        if i < nz {
+            h[(i, i)] += lam;
+        } else {
+            h[(i, i)] = 1.0;
+        }
     }
-    let sol = qp.solve(&h, &g, &a, &b)?;
-    let duv = &r * &sol.w;
+    let chol = h
+        .cholesky()
+        .ok_or("damped Gauss-Newton matrix is not positive definite")?;
+    let w = chol.solve(&(-g));
+    let du = r * w;
+    let du6 = [du[0], du[1], du[2], du[3], du[4], du[5]];
+    let inside = (0..m).all(|i| dot6(&cons.ineq_g[i], &du6) - slack[i] <= 0.0);
+    if inside {
+        return Ok(Step {
+            du: du6,
+            active: vec![],
+            kind: qp::StepKind::Unconstrained,
+            grad_norm,
+        });
+    }
+    // A constraint could become active: the QP (Clarabel, then the active-set polish).
+    let hd = DMatrix::from_fn(nz, nz, |i, j| h[(i, j)]);
+    let b = DVector::from_vec(slack);
+    let sol = qp.solve(&hd, &g_dyn, &dyn_a(), &b)?;
+    let mut d = [0.0; 6];
+    for k in 0..6 {
+        d[k] = (0..nz).map(|j| r[(k, j)] * sol.w[j]).sum();
+    }
     Ok(Step {
-        du: [duv[0], duv[1], duv[2], duv[3], duv[4], duv[5]],
+        du: d,
         active: sol.active,
         kind: sol.kind,
         grad_norm,

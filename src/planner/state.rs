@@ -7,7 +7,7 @@
 
 use super::settings::Mode;
 use crate::kinematics::{Config, NormalEquations};
-use nalgebra::{DMatrix, Vector3};
+use nalgebra::{DMatrix, Matrix6, Vector3};
 
 /// Orthonormal basis (3 x 2) of the plane orthogonal to v.
 pub fn tangent_basis(v: &Vector3<f64>) -> DMatrix<f64> {
@@ -50,6 +50,25 @@ pub fn null_space(a: &DMatrix<f64>, n: usize) -> DMatrix<f64> {
     z
 }
 
+/// When every equality row fixes one coordinate, the null space is spanned by the other unit
+/// vectors (no decomposition needed).
+fn coordinate_null_space(eq_a: &[[f64; 6]], n: usize) -> Option<DMatrix<f64>> {
+    let mut fixed = [false; 6];
+    for a in eq_a {
+        let nz: Vec<usize> = (0..n).filter(|&j| a[j] != 0.0).collect();
+        if nz.len() != 1 {
+            return None;
+        }
+        fixed[nz[0]] = true;
+    }
+    let free: Vec<usize> = (0..n).filter(|&j| !fixed[j]).collect();
+    let mut z = DMatrix::zeros(n, free.len());
+    for (c, &j) in free.iter().enumerate() {
+        z[(j, c)] = 1.0;
+    }
+    Some(z)
+}
+
 /// The chart of a run: mode and equality null-space basis (constant over the run).
 pub struct Chart {
     pub mode: Mode,
@@ -64,7 +83,7 @@ impl Chart {
                 let a = DMatrix::from_fn(eq_a.len(), 6, |i, j| eq_a[i][j]);
                 Chart {
                     mode,
-                    z: null_space(&a, 6),
+                    z: coordinate_null_space(eq_a, 6).unwrap_or_else(|| null_space(&a, 6)),
                 }
             }
             Mode::Unit => {
@@ -79,6 +98,19 @@ impl Chart {
                 Chart { mode, z }
             }
         }
+    }
+
+    /// R = T(x) Z as a 6 x 6 matrix whose columns beyond nz are zero, and nz.
+    pub fn reduced_basis6(&self, x: &[f64; 6]) -> (Matrix6<f64>, usize) {
+        let r = self.reduced_basis(x);
+        let nz = r.ncols().min(6);
+        let mut m = Matrix6::zeros();
+        for j in 0..nz {
+            for i in 0..6 {
+                m[(i, j)] = r[(i, j)];
+            }
+        }
+        (m, nz)
     }
 
     /// R = T(x) Z (6 x nz).
