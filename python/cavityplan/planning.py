@@ -140,6 +140,8 @@ def _arr(arg, value) -> np.ndarray:
 
 def _constraint_kwargs(p, center_z, center_bounds, direction_bounds, equality, inequalities) -> dict:
     """Keyword arguments of ``_core.plan``/``plan_many``; absent pieces stay None (core defaults)."""
+    if center_z is None and center_bounds is None and direction_bounds is None and equality is None and inequalities is None:
+        return {"fix_z_at_x0": True}  # the common case, kept cheap
     kw: dict = {}
     if center_bounds is not None or direction_bounds is not None:
         if p.ndim == 3:

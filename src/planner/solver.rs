@@ -384,19 +384,11 @@ type Subset = (Vec<[f64; 3]>, Vec<[f64; 3]>);
 
 /// The subsample of the coarse stage: an evenly strided share of the target crater and of the
 /// points off it (about [`COARSE_CRATER`] + [`COARSE_BACKGROUND`] points).
-fn coarse_subset(problem: &Problem) -> Option<Subset> {
+fn coarse_subset(problem: &Problem, disp: &[f64]) -> Option<Subset> {
     let m = problem.points.len();
     if m < COARSE_MIN_POINTS {
         return None;
     }
-    let disp: Vec<f64> = problem
-        .points
-        .iter()
-        .zip(problem.targets)
-        .map(|(p, q)| {
-            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
-        })
-        .collect();
     let dmax = disp.iter().cloned().fold(0.0_f64, f64::max);
     if dmax <= 0.0 {
         return None;
@@ -657,7 +649,16 @@ pub fn plan_observed(
     } else {
         problem
     };
-    let flat = problem.flat_cost();
+    // Target displacements |q*_k - p_k| once: the plateau level F_flat and the coarse subsample.
+    let disp: Vec<f64> = problem
+        .points
+        .iter()
+        .zip(problem.targets)
+        .map(|(p, q)| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
+        .collect();
+    let flat: f64 = disp.iter().map(|d| d * d).sum();
     let infeasible = |msg: String| PlanResult {
         x: [f64::NAN; 6],
         status: Status::Infeasible,
@@ -681,7 +682,7 @@ pub fn plan_observed(
         Err(msg) => return Ok(infeasible(msg)),
     };
     let chart = Chart::new(settings.mode, &cons.eq_a);
-    let subset = coarse_subset(problem);
+    let subset = coarse_subset(problem, &disp);
     let mut qp = StepQp::new();
     let mut nit = 0;
     let mut nfev = 0.0;

@@ -9,6 +9,7 @@ use crate::planner::{self, Constraints, Job, Mode, PlanResult, Problem, Settings
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyReadonlyArrayDyn};
 use pyo3::exceptions::PyValueError;
+use pyo3::intern;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -188,20 +189,20 @@ fn settings(
 
 fn result_dict<'py>(py: Python<'py>, r: &PlanResult) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
-    d.set_item("x", r.x.to_vec().into_pyarray(py))?;
-    d.set_item("status", r.status.name())?;
-    d.set_item("status_code", r.status.code())?;
-    d.set_item("success", r.success)?;
-    d.set_item("message", r.message.clone())?;
-    d.set_item("nit", r.nit)?;
-    d.set_item("nfev", r.nfev)?;
-    d.set_item("cost", r.cost)?;
-    d.set_item("grad_norm", r.grad_norm)?;
-    d.set_item("constraint_violation", r.constraint_violation)?;
-    d.set_item("flat_cost", r.flat_cost)?;
-    d.set_item("restarts", r.restarts)?;
-    d.set_item("qp_solves", r.qp_solves)?;
-    d.set_item("time_s", r.time_s)?;
+    d.set_item(intern!(py, "x"), r.x.to_vec().into_pyarray(py))?;
+    d.set_item(intern!(py, "status"), r.status.name())?;
+    d.set_item(intern!(py, "status_code"), r.status.code())?;
+    d.set_item(intern!(py, "success"), r.success)?;
+    d.set_item(intern!(py, "message"), r.message.clone())?;
+    d.set_item(intern!(py, "nit"), r.nit)?;
+    d.set_item(intern!(py, "nfev"), r.nfev)?;
+    d.set_item(intern!(py, "cost"), r.cost)?;
+    d.set_item(intern!(py, "grad_norm"), r.grad_norm)?;
+    d.set_item(intern!(py, "constraint_violation"), r.constraint_violation)?;
+    d.set_item(intern!(py, "flat_cost"), r.flat_cost)?;
+    d.set_item(intern!(py, "restarts"), r.restarts)?;
+    d.set_item(intern!(py, "qp_solves"), r.qp_solves)?;
+    d.set_item(intern!(py, "time_s"), r.time_s)?;
     Ok(d)
 }
 
@@ -269,7 +270,7 @@ fn plan<'py>(
         let k = iterates.len();
         let a = Array2::from_shape_vec((k, 6), iterates.into_iter().flatten().collect())
             .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
-        d.set_item("iterates", a.into_pyarray(py))?;
+        d.set_item(intern!(py, "iterates"), a.into_pyarray(py))?;
     }
     Ok(d)
 }
@@ -499,10 +500,13 @@ fn damped_step<'py>(
         planner::damped_step(&problem, &xv, lam)
     })?;
     let d = PyDict::new(py);
-    d.set_item("du", step.du.to_vec().into_pyarray(py))?;
-    d.set_item("active", step.active)?;
-    d.set_item("kind", format!("{:?}", step.kind).to_lowercase())?;
-    d.set_item("grad_norm", step.grad_norm)?;
+    d.set_item(intern!(py, "du"), step.du.to_vec().into_pyarray(py))?;
+    d.set_item(intern!(py, "active"), step.active)?;
+    d.set_item(
+        intern!(py, "kind"),
+        format!("{:?}", step.kind).to_lowercase(),
+    )?;
+    d.set_item(intern!(py, "grad_norm"), step.grad_norm)?;
     Ok(d)
 }
 
