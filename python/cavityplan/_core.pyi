@@ -74,3 +74,24 @@ def depth_of_cut(post_points: _F, plane_point: _F, plane_normal: _F, direction: 
 def rasterize(
     points: _F, depth: _F, triangles: npt.NDArray[np.int64], origin: _F, step: float, rows: int, cols: int, fill: float
 ) -> _F: ...
+
+def surface_paths(
+    cost: npt.NDArray[np.float32],
+    jump_costs: npt.NDArray[np.float32],
+    prior: npt.NDArray[np.float32] | None = None,
+    prior_weight: float = 0.0,
+    prior_rows: float = 1.0,
+    parallel: bool = True,
+) -> npt.NDArray[np.int64]: ...
+def surface_cost_stack(
+    images: npt.NDArray[np.float32],
+    pad: npt.NDArray[np.int64],
+    bright_threshold: npt.NDArray[np.float32],
+    floor: npt.NDArray[np.float32],
+    step_weight: float,
+    step_window: int,
+    above_weight: float,
+    above_pixels: float,
+    above_margin: int,
+    parallel: bool = True,
+) -> npt.NDArray[np.float32]: ...

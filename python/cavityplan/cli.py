@@ -24,6 +24,58 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    """Simulate (unless --data), reconstruct, fit, Table I, Table II, figures."""
+    from .experiments.reproduce import print_summary, reproduce
+
+    record = reproduce(
+        args.out,
+        args.data,
+        quick=args.quick,
+        overwrite=args.overwrite,
+        seed=args.seed,
+        method=args.method,
+        table2=not args.no_table2,
+        progress=not args.no_progress,
+        robust_fit=args.robust_fit,
+        surface=args.surface,
+    )
+    print_summary(record, args.out)
+    return 0
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
+    """Reconstructs one OCT scan: surface cloud, height map, cavity mask, preview."""
+    import json
+
+    from .oct import read_scan, reconstruct
+
+    roi = None
+    if args.roi_circle is not None:
+        roi = {"circle": list(args.roi_circle)}
+    elif args.roi_polygon is not None:
+        try:
+            verts = [[float(v) for v in pair.split(",")] for pair in args.roi_polygon.split(";") if pair.strip()]
+        except ValueError:
+            raise ValueError(f"--roi-polygon: expected 'x,y;x,y;...' in mm, got {args.roi_polygon!r}") from None
+        roi = {"polygon": verts}
+    scan = read_scan(args.scan, progress=not args.no_progress)
+    rec = reconstruct(
+        scan,
+        args.method,
+        pre_surface=args.pre_surface,
+        roi=roi,
+        threshold_mm=args.threshold_mm,
+        progress=not args.no_progress,
+    )
+    paths = rec.save(args.output, images=scan.images, overwrite=args.overwrite)
+    s = rec.summary()
+    print(json.dumps({k: s[k] for k in ("scan", "method", "grid", "detected_fraction", "points", "cavity_cells", "cavity_max_depth_mm", "cavity_volume_mm3")}, indent=1))
+    for path in paths.values():
+        print(f"wrote {path}")
+    return 0
+
+
 def _simulate(args: argparse.Namespace) -> int:
     """Simulates the phantom dataset (or the quick set) and prints a per-model summary."""
     from .simulate import model_summary, simulate_dataset
@@ -60,6 +112,33 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="predict one cavity with a built-in model")
     d.set_defaults(func=_demo)
+    rp = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's Tables I and II end to end (simulates the default dataset unless --data)",
+        description=_reproduce.__doc__,
+    )
+    rp.add_argument("--data", metavar="DATASET", help="dataset folder with dataset.json (default: simulate one into DIR/dataset)")
+    rp.add_argument("--out", metavar="DIR", default="reproduce", help="output folder (default: ./reproduce); must be new or empty")
+    rp.add_argument("--quick", action="store_true", help="simulate the small quick dataset (about a minute in all)")
+    rp.add_argument("--overwrite", action="store_true", help="replace the outputs of a previous reproduce run in DIR")
+    rp.add_argument("--seed", type=int, default=0, help="seed of the simulation, sampling, fits and planner protocol")
+    rp.add_argument("--method", choices=["robust", "argmax"], default="robust", help="OCT surface detector: robust (default) or argmax (the paper's)")
+    rp.add_argument("--surface", choices=["plane", "quadric"], default="plane", help="local pre-surface for the depths: plane (the spec) or quadric (curved phantoms)")
+    rp.add_argument("--robust-fit", action="store_true", help="trimmed refit against failed reconstructions (not the paper's fit)")
+    rp.add_argument("--no-table2", action="store_true", help="skip the planner experiment")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rp.set_defaults(func=_reproduce)
+    r = sub.add_parser("reconstruct", help="OCT scan -> surface point cloud, height map, segmented cavity")
+    r.add_argument("scan", help="scan folder (or its scan.json), see shared/spec/oct-scan-format.md")
+    r.add_argument("-o", "--output", required=True, help="output folder (created; existing outputs are kept unless --overwrite)")
+    r.add_argument("--method", choices=["robust", "argmax"], default="robust", help="surface detector (default robust; argmax = the paper)")
+    r.add_argument("--pre-surface", choices=["plane", "quadratic"], default="plane", help="pre-ablation surface model")
+    r.add_argument("--roi-circle", type=float, nargs=3, metavar=("CX", "CY", "R"), help="manual cavity ROI: circle in world mm")
+    r.add_argument("--roi-polygon", metavar="X,Y;X,Y;...", help="manual cavity ROI: polygon vertices in world mm")
+    r.add_argument("--threshold-mm", type=float, default=None, help="cavity depth threshold (default automatic)")
+    r.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.set_defaults(func=_reconstruct)
     sm = sub.add_parser(
         "simulate",
         help="simulate the phantom dataset: OCT B-scan stacks of laser cavities with an answer key",

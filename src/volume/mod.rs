@@ -12,9 +12,10 @@
 //! jaccard = V_ovl / (V_pred + V_truth - V_ovl)
 //! ```
 //!
-//! Quadrature ([`quad`]): adaptive Gauss-Kronrod G7/K15 with the kinks of the integrands
-//! (where a field crosses 0 or the two fields cross) found by root refinement along each
-//! line and used as breakpoints, so smooth pieces converge fast.
+//! Quadrature ([`quad`]): adaptive Gauss-Kronrod (G7/K15, or G3/K7 where structural
+//! breakpoints already cut a range into more than 8 pieces) with the kinks of the
+//! integrands (where a field crosses 0 or the two fields cross) found by root refinement
+//! along each line and used as breakpoints, so smooth pieces converge fast.
 //!
 //! * Two radial fields centred on the beam axis: the integrals are 2 pi int q(r) r dr over
 //!   [0, R], a 1-D problem whose crossing radii are split exactly ([`Method::Radial`]).
@@ -22,7 +23,11 @@
 //!   removes the square-root ends of the chords), inner over u on the chord, with
 //!   breakpoints at each field's structural kinks (grid lines, the rims and zero-crossing
 //!   circles and centre of radial fields) and at the crossings found along each line
-//!   ([`Method::Cartesian`]).
+//!   ([`Method::Cartesian`]). Where the number of crossings on a line changes between two
+//!   outer nodes (a crossing curve tangent to the lines), the outer piece is split there
+//!   (for radial fields; see [`quad::outer`]), because both rules of a pair can miss that
+//!   (w - w0)^(3/2) singularity alike. Two radial fields with the same centre cross on
+//!   circles, found once in r and used as structural breakpoints.
 //!
 //! The tolerance is relative to max(V_pred, V_truth) and applies to all five integrals.
 
@@ -131,11 +136,6 @@ pub struct Integrals {
     pub method: Method,
 }
 
-fn concentric(pred: &DepthField, truth: &DepthField) -> bool {
-    matches!((pred, truth), (DepthField::Radial(p), DepthField::Radial(t))
-        if p.offset == [0.0, 0.0] && t.offset == [0.0, 0.0])
-}
-
 fn check_roi(roi_radius: f64) -> Result<()> {
     check_finite("roi_radius", &[roi_radius])?;
     if roi_radius <= 0.0 {
@@ -160,16 +160,19 @@ pub fn integrate(
         used: 0,
         max: settings.max_nodes,
     };
-    if concentric(pred, truth) {
-        Ok(radial(pred, truth, roi_radius, settings.tol, &mut budget))
-    } else {
-        Ok(cartesian(
+    match (pred, truth) {
+        (DepthField::Radial(p), DepthField::Radial(t))
+            if p.offset == [0.0, 0.0] && t.offset == [0.0, 0.0] =>
+        {
+            Ok(radial(p, t, roi_radius, settings.tol, &mut budget))
+        }
+        _ => Ok(cartesian(
             pred,
             truth,
             roi_radius,
             settings.tol,
             &mut budget,
-        ))
+        )),
     }
 }
 
@@ -230,16 +233,8 @@ pub fn volume_metrics(
     Ok(m)
 }
 
-fn radial(
-    pred: &DepthField,
-    truth: &DepthField,
-    roi: f64,
-    tol: f64,
-    budget: &mut Budget,
-) -> Integrals {
-    let (DepthField::Radial(p), DepthField::Radial(t)) = (pred, truth) else {
-        unreachable!("radial() is only called on two radial fields")
-    };
+/// Both fields radial about the beam axis.
+fn radial(p: &RadialField, t: &RadialField, roi: f64, tol: f64, budget: &mut Budget) -> Integrals {
     let mut breaks = vec![0.0, roi];
     for prof in [&p.profile, &t.profile] {
         // Closed-form rims are known; a network's crossings are found by the sign scan.
@@ -292,8 +287,16 @@ fn cartesian(
     tol: f64,
     budget: &mut Budget,
 ) -> Integrals {
-    let pp = pred.prepare(roi);
-    let pt = truth.prepare(roi);
+    let mut pp = pred.prepare(roi);
+    let mut pt = truth.prepare(roi);
+    if let (DepthField::Radial(a), DepthField::Radial(b)) = (pred, truth) {
+        if a.offset == b.offset {
+            let o = a.offset[0].hypot(a.offset[1]);
+            let rc = field::crossing_radii(a, b, roi + o);
+            pp.kinks.extend_from_slice(&rc);
+            pt.kinks.extend_from_slice(&rc);
+        }
+    }
     // Floor: a pair too small for the pilot to see is integrated to 1e-12 mm mean depth.
     let scale = pilot_scale(pred, truth, roi, budget).max(1e-12 * PI * roi * roi);
     // Inner lines: their errors, integrated over w in [-R, R], stay at 5 % of the target.
@@ -308,11 +311,11 @@ fn cartesian(
     sort_dedup(&mut phib, 1e-14);
     let mut ub: Vec<f64> = Vec::new();
     let mut inner_pieces = 0usize;
-    let mut g = |phi: f64, budget: &mut Budget| -> (Q, Q) {
+    let mut g = |phi: f64, budget: &mut Budget| -> (Q, Q, usize) {
         let w = roi * phi.sin();
         let c = roi * phi.cos();
         if c <= 0.0 {
-            return (ZERO, ZERO);
+            return (ZERO, ZERO, 0);
         }
         ub.clear();
         ub.push(-c);
@@ -329,9 +332,10 @@ fn cartesian(
             v[i] *= c;
             e[i] *= c;
         }
-        (v, e)
+        (v, e, r.roots)
     };
-    let (res, lines) = quad::outer(&mut g, &phib, tol, 0.0, 1e-13, budget);
+    let topology = !matches!(pred, DepthField::Grid(_)) && !matches!(truth, DepthField::Grid(_));
+    let (res, lines) = quad::outer(&mut g, &phib, tol, 0.0, 1e-13, topology, budget);
     Integrals {
         value: res.value,
         err: res.err,
