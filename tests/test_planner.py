@@ -371,3 +371,15 @@ def test_clarabel_steps_are_used_when_a_bound_binds():
     # the untilted truth (0, 0, -1) lies on v_z >= -1: some steps must go through the QP
     s = t2.run_protocol(MODELS["slp_medium_deep"], "paper", seed=0).summary
     assert s["cases_with_qp"] >= 1 and s["successes"] == 225
+
+
+def test_free_center_z_lands_on_the_beam_axis():
+    # without the equality the problem is flat along the beam axis: any centre on it is a solution
+    model = MODELS["slp_medium_deep"]
+    x_gt = np.concatenate([[0, 0, 0], t2.rotation(15, -15) @ [0, 0, -1.0]])
+    r = plan(PRE, target(model, x_gt), model, [0.2, 0.1, 0.3, 0.1, 0.1, -0.9], center_z="free")
+    assert r.success and r.cost < 1e-16
+    v = x_gt[3:]
+    a = r.center - x_gt[:3]
+    assert np.linalg.norm(a - (a @ v) / (v @ v) * v) < 1e-8
+    np.testing.assert_allclose(r.direction, v, atol=1e-8)
