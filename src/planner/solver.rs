@@ -20,8 +20,11 @@ const MU_MAX: f64 = 1e16;
 const MU_MIN: f64 = 1e-10;
 /// Coarse stage: used when the cloud has at least this many points ...
 const COARSE_MIN_POINTS: usize = 256;
-/// ... with about this many points off the target crater.
-const COARSE_BACKGROUND: usize = 64;
+/// ... with about this many points of the target crater (displaced by more than 10 % of the
+/// largest displacement) ...
+const COARSE_CRATER: usize = 24;
+/// ... and about this many points off it.
+const COARSE_BACKGROUND: usize = 16;
 
 /// How one local run ended.
 #[derive(Debug, Clone, PartialEq)]
@@ -91,22 +94,29 @@ fn step_at(
     mu: f64,
     qp: &mut StepQp,
 ) -> std::result::Result<Step, String> {
-    let r = chart.reduced_basis(x);
-    let nz = r.ncols();
-    let jtj = DMatrix::from_fn(6, 6, |i, j| ne.jtj[(i, j)]);
-    let jtr = DVector::from_fn(6, |i, _| ne.jtr[i]);
-    let h0 = r.transpose() * &jtj * &r;
-    let g = r.transpose() * &jtr;
+    // Fixed-size fast path: R is 6 x 6 with zero columns beyond nz, so H0 and g are zero
+    // there; the padded block of H is set to I and the padded part of w stays 0.
+    let (r, nz) = chart.reduced_basis6(x);
+    let h0 = r.transpose() * ne.jtj * r;
+    let g = r.transpose() * ne.jtr;
     let m = cons.ineq_g.len();
-    let gm = DMatrix::from_fn(m, 6, |i, j| cons.ineq_g[i][j]);
-    let a = &gm * &r;
-    let b = DVector::from_fn(m, |i, _| {
-        (cons.ineq_h[i] - dot6(&cons.ineq_g[i], x)).max(0.0)
-    });
-    let near: Vec<usize> = (0..m)
-        .filter(|&i| b[i] <= NEAR_ACTIVE * (1.0 + cons.ineq_h[i].abs()))
+    let slack: Vec<f64> = (0..m)
+        .map(|i| (cons.ineq_h[i] - dot6(&cons.ineq_g[i], x)).max(0.0))
         .collect();
-    let grad_norm = 2.0 * projected_gradient(&g, &a, &near);
+    let near: Vec<usize> = (0..m)
+        .filter(|&i| slack[i] <= NEAR_ACTIVE * (1.0 + cons.ineq_h[i].abs()))
+        .collect();
+    let dyn_a = || {
+        DMatrix::from_fn(m, nz, |i, j| {
+            (0..6).map(|k| cons.ineq_g[i][k] * r[(k, j)]).sum::<f64>()
+        })
+    };
+    let g_dyn = DVector::from_fn(nz, |i, _| g[i]);
+    let grad_norm = if near.is_empty() {
+        2.0 * g.norm()
+    } else {
+        2.0 * projected_gradient(&g_dyn, &dyn_a(), &near)
+    };
     let lam = match lambda {
         Some(l) => l,
         None => {
@@ -114,14 +124,39 @@ fn step_at(
             mu * grad_norm + 1e-14 * dmax.max(1e-300)
         }
     };
-    let mut h = h0.clone();
-    for i in 0..nz {
-        h[(i, i)] += lam;
+    let mut h = h0;
+    for i in 0..6 {
+        if i < nz {
+            h[(i, i)] += lam;
+        } else {
+            h[(i, i)] = 1.0;
+        }
     }
-    let sol = qp.solve(&h, &g, &a, &b)?;
-    let duv = &r * &sol.w;
+    let chol = h
+        .cholesky()
+        .ok_or("damped Gauss-Newton matrix is not positive definite")?;
+    let w = chol.solve(&(-g));
+    let du = r * w;
+    let du6 = [du[0], du[1], du[2], du[3], du[4], du[5]];
+    let inside = (0..m).all(|i| dot6(&cons.ineq_g[i], &du6) - slack[i] <= 0.0);
+    if inside {
+        return Ok(Step {
+            du: du6,
+            active: vec![],
+            kind: qp::StepKind::Unconstrained,
+            grad_norm,
+        });
+    }
+    // A constraint could become active: the QP (Clarabel, then the active-set polish).
+    let hd = DMatrix::from_fn(nz, nz, |i, j| h[(i, j)]);
+    let b = DVector::from_vec(slack);
+    let sol = qp.solve(&hd, &g_dyn, &dyn_a(), &b)?;
+    let mut d = [0.0; 6];
+    for k in 0..6 {
+        d[k] = (0..nz).map(|j| r[(k, j)] * sol.w[j]).sum();
+    }
     Ok(Step {
-        du: [duv[0], duv[1], duv[2], duv[3], duv[4], duv[5]],
+        du: d,
         active: sol.active,
         kind: sol.kind,
         grad_norm,
@@ -347,36 +382,30 @@ fn model_terms(ne: &crate::kinematics::NormalEquations, du: &[f64; 6]) -> (f64, 
 /// Points and targets of the coarse stage.
 type Subset = (Vec<[f64; 3]>, Vec<[f64; 3]>);
 
-/// The subsample of the coarse stage: every target point displaced by more than 10 % of the
-/// largest displacement, plus an evenly strided share of the others.
-fn coarse_subset(problem: &Problem) -> Option<Subset> {
+/// The subsample of the coarse stage: an evenly strided share of the target crater and of the
+/// points off it (about [`COARSE_CRATER`] + [`COARSE_BACKGROUND`] points).
+fn coarse_subset(problem: &Problem, disp: &[f64]) -> Option<Subset> {
     let m = problem.points.len();
     if m < COARSE_MIN_POINTS {
         return None;
     }
-    let disp: Vec<f64> = problem
-        .points
-        .iter()
-        .zip(problem.targets)
-        .map(|(p, q)| {
-            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
-        })
-        .collect();
     let dmax = disp.iter().cloned().fold(0.0_f64, f64::max);
     if dmax <= 0.0 {
         return None;
     }
     let crater = disp.iter().filter(|d| **d > 0.1 * dmax).count();
-    let stride = ((m - crater) / COARSE_BACKGROUND).max(1);
-    let mut pts = Vec::new();
-    let mut tgs = Vec::new();
-    let mut bg = 0usize;
+    let stride_bg = ((m - crater) / COARSE_BACKGROUND).max(1);
+    let stride_cr = (crater / COARSE_CRATER).max(1);
+    let mut pts = Vec::with_capacity(COARSE_CRATER + COARSE_BACKGROUND + 2);
+    let mut tgs = Vec::with_capacity(COARSE_CRATER + COARSE_BACKGROUND + 2);
+    let (mut bg, mut cr) = (0usize, 0usize);
     for k in 0..m {
         let keep = if disp[k] > 0.1 * dmax {
-            true
+            cr += 1;
+            cr.is_multiple_of(stride_cr)
         } else {
             bg += 1;
-            bg.is_multiple_of(stride)
+            bg.is_multiple_of(stride_bg)
         };
         if keep {
             pts.push(problem.points[k]);
@@ -620,7 +649,16 @@ pub fn plan_observed(
     } else {
         problem
     };
-    let flat = problem.flat_cost();
+    // Target displacements |q*_k - p_k| once: the plateau level F_flat and the coarse subsample.
+    let disp: Vec<f64> = problem
+        .points
+        .iter()
+        .zip(problem.targets)
+        .map(|(p, q)| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
+        .collect();
+    let flat: f64 = disp.iter().map(|d| d * d).sum();
     let infeasible = |msg: String| PlanResult {
         x: [f64::NAN; 6],
         status: Status::Infeasible,
@@ -633,6 +671,7 @@ pub fn plan_observed(
         constraint_violation: f64::NAN,
         flat_cost: flat,
         restarts: 0,
+        qp_solves: 0,
         time_s: t0.elapsed().as_secs_f64(),
     };
     if let Some(msg) = cons.contradiction() {
@@ -643,7 +682,7 @@ pub fn plan_observed(
         Err(msg) => return Ok(infeasible(msg)),
     };
     let chart = Chart::new(settings.mode, &cons.eq_a);
-    let subset = coarse_subset(problem);
+    let subset = coarse_subset(problem, &disp);
     let mut qp = StepQp::new();
     let mut nit = 0;
     let mut nfev = 0.0;
@@ -752,6 +791,7 @@ pub fn plan_observed(
         constraint_violation: cons.violation(&x),
         flat_cost: flat,
         restarts,
+        qp_solves: qp.clarabel_calls,
         time_s: t0.elapsed().as_secs_f64(),
     })
 }
