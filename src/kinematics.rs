@@ -119,6 +119,23 @@ pub fn check_points(arg: &str, points: &[[f64; 3]]) -> Result<()> {
     Ok(())
 }
 
+/// Validates pre-ablation points and their targets q*_k: both non-empty and finite, one target per point.
+pub fn check_correspondences(points: &[[f64; 3]], targets: &[[f64; 3]]) -> Result<()> {
+    check_points("pre_points", points)?;
+    check_points("targets", targets)?;
+    if points.len() != targets.len() {
+        return Err(CoreError::arg(
+            "targets",
+            format!(
+                "expected ({}, 3) like pre_points, got ({}, 3)",
+                points.len(),
+                targets.len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Per-point quantities of one block of points (at most [`BLOCK`]), structure-of-arrays
 /// so that the loops over points vectorise: e_hat = P(p - p_c)/s (zero on the axis), s, t,
 /// d = f(s) and f'(s).
@@ -459,18 +476,7 @@ pub fn normal_equations(
     net: &DepthNet,
     parallel: bool,
 ) -> Result<NormalEquations> {
-    check_points("pre_points", points)?;
-    check_points("targets", targets)?;
-    if points.len() != targets.len() {
-        return Err(CoreError::arg(
-            "targets",
-            format!(
-                "expected ({}, 3) like pre_points, got ({}, 3)",
-                points.len(),
-                targets.len()
-            ),
-        ));
-    }
+    check_correspondences(points, targets)?;
     Ok(normal_equations_unchecked(
         points, targets, cfg, net, parallel,
     ))

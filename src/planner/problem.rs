@@ -8,7 +8,7 @@
 
 use crate::depth::DepthNet;
 use crate::error::{CoreError, Result};
-use crate::kinematics::check_points;
+use crate::kinematics::check_correspondences;
 
 /// Names of the six coordinates, for messages.
 pub const COORD: [&str; 6] = ["p_c,x", "p_c,y", "p_c,z", "v_c,x", "v_c,y", "v_c,z"];
@@ -218,18 +218,7 @@ impl<'a> Problem<'a> {
         net: &'a DepthNet,
         constraints: &'a Constraints,
     ) -> Result<Self> {
-        check_points("pre_points", points)?;
-        check_points("targets", targets)?;
-        if points.len() != targets.len() {
-            return Err(CoreError::arg(
-                "targets",
-                format!(
-                    "expected ({}, 3) like pre_points, got ({}, 3)",
-                    points.len(),
-                    targets.len()
-                ),
-            ));
-        }
+        check_correspondences(points, targets)?;
         Ok(Problem {
             points,
             targets,
