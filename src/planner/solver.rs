@@ -477,6 +477,7 @@ fn on_plateau(
     x: &[f64; 6],
     cost: f64,
     flat: f64,
+    target_span: f64,
     v_start: f64,
 ) -> bool {
     if flat <= 0.0 || cost < settings.suspicious_ratio * flat {
@@ -493,26 +494,30 @@ fn on_plateau(
     let Ok(cav) = forward(problem.points, &config(x), problem.net, false) else {
         return true;
     };
-    let (dmin, dmax) = cav
-        .depth
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), d| {
-            (a.min(*d), b.max(*d))
-        });
-    let disp: Vec<f64> = problem
+    vn * span(&cav.depth) < 0.05 * target_span
+}
+
+/// Target displacements |q*_k - p_k|, computed once per solve: the plateau level F_flat,
+/// the crater contrast of the plateau test and the coarse subsample all derive from them.
+fn target_displacements(problem: &Problem) -> Vec<f64> {
+    problem
         .points
         .iter()
         .zip(problem.targets)
         .map(|(p, q)| {
             ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
         })
-        .collect();
-    let (tmin, tmax) = disp
+        .collect()
+}
+
+/// max - min of a slice.
+fn span(xs: &[f64]) -> f64 {
+    let (lo, hi) = xs
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), d| {
             (a.min(*d), b.max(*d))
         });
-    vn * (dmax - dmin) < 0.05 * (tmax - tmin)
+    hi - lo
 }
 
 /// Data-driven restarts: centre at the mean of the most displaced target points, direction
@@ -649,15 +654,8 @@ pub fn plan_observed(
     } else {
         problem
     };
-    // Target displacements |q*_k - p_k| once: the plateau level F_flat and the coarse subsample.
-    let disp: Vec<f64> = problem
-        .points
-        .iter()
-        .zip(problem.targets)
-        .map(|(p, q)| {
-            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
-        })
-        .collect();
+    let disp = target_displacements(problem);
+    let target_span = span(&disp);
     let flat: f64 = disp.iter().map(|d| d * d).sum();
     let infeasible = |msg: String| PlanResult {
         x: [f64::NAN; 6],
@@ -696,6 +694,7 @@ pub fn plan_observed(
             &run.state.x,
             run.state.ne.cost,
             flat,
+            target_span,
             v_start,
         );
         (converged, plateau)
