@@ -167,6 +167,18 @@ struct Piece {
     key: f64,
 }
 
+/// Value, error and piece count re-summed from the pieces: the running sums drift by
+/// rounding after many add/subtract steps.
+fn resum(heap: &BinaryHeap<Piece>, done: &[Piece]) -> (Q, Q, usize) {
+    let mut value = ZERO;
+    let mut err = ZERO;
+    for p in heap.iter().chain(done.iter()) {
+        add(&mut value, &p.k, 1.0);
+        add(&mut err, &p.err, 1.0);
+    }
+    (value, err, heap.len() + done.len())
+}
+
 impl PartialEq for Piece {
     fn eq(&self, o: &Self) -> bool {
         self.key.total_cmp(&o.key) == Ordering::Equal
@@ -501,14 +513,7 @@ where
             f,
         );
     };
-    // Re-sum from the pieces: the running sums drift by rounding after many add/subtract steps.
-    let mut value = ZERO;
-    let mut err = ZERO;
-    let pieces = heap.len() + done.len();
-    for p in heap.iter().chain(done.iter()) {
-        add(&mut value, &p.k, 1.0);
-        add(&mut err, &p.err, 1.0);
-    }
+    let (value, err, pieces) = resum(&heap, &done);
     LineResult {
         value,
         err,
@@ -643,13 +648,7 @@ where
         pending.push((p.a, m));
         pending.push((m, p.b));
     };
-    let mut value = ZERO;
-    let mut err = ZERO;
-    let pieces = heap.len() + done.len();
-    for p in heap.iter().chain(done.iter()) {
-        add(&mut value, &p.k, 1.0);
-        add(&mut err, &p.err, 1.0);
-    }
+    let (value, err, pieces) = resum(&heap, &done);
     (
         LineResult {
             value,
