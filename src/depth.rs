@@ -203,6 +203,8 @@ impl DepthNet {
     /// f(s) and df/ds over a slice, into `d` and `fp` (same length as `s`).
     /// Evaluates hidden unit by hidden unit over blocks of points so that the loops vectorise;
     /// gives the same numbers as [`DepthNet::value_and_derivative`] to rounding.
+    /// Always inlined, so that it takes the vector width of the kernel that calls it.
+    #[inline(always)]
     pub fn eval_into(&self, s: &[f64], d: &mut [f64], fp: &mut [f64]) {
         let mut x = [0.0; BLOCK];
         for ((sb, db), gb) in s

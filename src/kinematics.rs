@@ -28,6 +28,7 @@ use crate::depth::{DepthNet, BLOCK};
 use crate::error::{check_finite, CoreError, Result};
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Lever length L between the laser origin p_o and the centre p_c (mm).
 pub const LEVER: f64 = 1.0;
@@ -249,33 +250,138 @@ fn point_jacobian(b: &Block, i: usize, v: &Vector3<f64>) -> [f64; 18] {
     out
 }
 
-/// Forward kinematics (and, if asked, the Jacobian) of all points in one pass: they share
-/// s, f and f'. Serial runs append to fresh buffers (nothing is zero-filled first); large M
-/// with `parallel` fills preallocated buffers over rayon's pool in fixed chunks.
-pub fn evaluate(
+/// Output buffers of [`evaluate_into`], possibly uninitialised (numpy's `empty`, a Vec's
+/// spare capacity): when it returns `Ok`, every element has been written. `depth` and `s`
+/// hold M values; `points` is empty or 3M long (q, (M, 3) row-major); `jacobian` is empty
+/// or 18M long (dq/dX, (M, 3, 6) row-major).
+pub struct Outputs<'a> {
+    pub depth: &'a mut [MaybeUninit<f64>],
+    pub s: &'a mut [MaybeUninit<f64>],
+    pub points: &'a mut [MaybeUninit<f64>],
+    pub jacobian: &'a mut [MaybeUninit<f64>],
+}
+
+#[inline(always)]
+fn put(dst: &mut [MaybeUninit<f64>], src: &[f64]) {
+    for (d, &x) in dst.iter_mut().zip(src) {
+        d.write(x);
+    }
+}
+
+/// One serial run over `pts` into outputs of matching length; false if a depth is not finite.
+#[inline(always)]
+fn run_body(
+    pts: &[[f64; 3]],
+    c: &Vector3<f64>,
+    v: &Vector3<f64>,
+    inv_vv: f64,
+    net: &DepthNet,
+    out: Outputs<'_>,
+) -> bool {
+    let Outputs {
+        depth,
+        s,
+        points: q,
+        jacobian: jac,
+    } = out;
+    let mut finite = true;
+    let mut b = Block::new();
+    for (k0, pb) in pts.chunks(BLOCK).enumerate().map(|(n, pb)| (n * BLOCK, pb)) {
+        b.fill(pb, c, v, inv_vv, net);
+        let n = b.n;
+        finite &= b.d[..n].iter().all(|d| d.is_finite());
+        put(&mut depth[k0..k0 + n], &b.d[..n]);
+        put(&mut s[k0..k0 + n], &b.s[..n]);
+        // Fixed-size rows, so that each point is a few stores rather than a memcpy call.
+        if !q.is_empty() {
+            let rows = q[3 * k0..3 * (k0 + n)].as_chunks_mut::<3>().0;
+            for (i, (row, p)) in rows.iter_mut().zip(pb).enumerate() {
+                *row = point_q(&b, i, p, v).map(MaybeUninit::new);
+            }
+        }
+        if !jac.is_empty() {
+            let rows = jac[18 * k0..18 * (k0 + n)].as_chunks_mut::<18>().0;
+            for (i, row) in rows.iter_mut().enumerate() {
+                *row = point_jacobian(&b, i, v).map(MaybeUninit::new);
+            }
+        }
+    }
+    finite
+}
+
+/// Defines `$name`, which runs `$body` compiled for AVX2 when the CPU has it (checked at
+/// run time, once per call) and the baseline build otherwise. No FMA is enabled and no
+/// sum is reordered, so both builds give the same bits; only the vector width differs.
+macro_rules! simd_dispatch {
+    ($(#[$m:meta])* fn $name:ident => $body:ident ($($a:ident: $t:ty),* $(,)?) -> $r:ty) => {
+        $(#[$m])*
+        fn $name($($a: $t),*) -> $r {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                fn avx2($($a: $t),*) -> $r {
+                    $body($($a),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU supports AVX2, checked on the line above.
+                    return unsafe { avx2($($a),*) };
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+
+simd_dispatch! {
+    /// [`run_body`] at the widest vector width the CPU offers.
+    fn run => run_body(
+        pts: &[[f64; 3]],
+        c: &Vector3<f64>,
+        v: &Vector3<f64>,
+        inv_vv: f64,
+        net: &DepthNet,
+        out: Outputs<'_>,
+    ) -> bool
+}
+
+fn check_len(arg: &str, got: usize, want: &[usize]) -> Result<()> {
+    if want.contains(&got) {
+        return Ok(());
+    }
+    let w: Vec<String> = want.iter().map(|n| n.to_string()).collect();
+    Err(CoreError::arg(
+        arg,
+        format!(
+            "output buffer holds {got} values, expected {}",
+            w.join(" or ")
+        ),
+    ))
+}
+
+/// Forward kinematics (and, if asked, the Jacobian) of all points in one pass into
+/// caller-owned buffers: they share s, f and f'. Large M with `parallel` splits the work
+/// over rayon's pool in fixed chunks (the numbers do not depend on the thread count).
+pub fn evaluate_into(
     points: &[[f64; 3]],
     cfg: &Config,
     net: &DepthNet,
     parallel: bool,
-    want: Want,
-) -> Result<Evaluation> {
+    out: Outputs<'_>,
+) -> Result<()> {
     check_points("pre_points", points)?;
     let m = points.len();
+    check_len("depth", out.depth.len(), &[m])?;
+    check_len("s", out.s.len(), &[m])?;
+    check_len("points", out.points.len(), &[0, 3 * m])?;
+    check_len("jacobian", out.jacobian.len(), &[0, 18 * m])?;
     let (c, v) = (cfg.center, cfg.direction);
     let inv_vv = 1.0 / v.norm_squared();
-    let mut out = Evaluation::default();
-    if use_parallel(m, parallel) {
-        out.depth = vec![0.0; m];
-        out.s = vec![0.0; m];
-        out.points = vec![0.0; if want.points { 3 * m } else { 0 }];
-        out.jacobian = vec![0.0; if want.jacobian { 18 * m } else { 0 }];
-        let (qw, jw) = (
-            if want.points { 3 } else { 0 },
-            if want.jacobian { 18 } else { 0 },
-        );
+    let finite = if use_parallel(m, parallel) {
+        let qw = out.points.len() / m;
+        let jw = out.jacobian.len() / m;
         // Chunks of empty buffers are never yielded, so zip them through padded iterators.
-        let mut q_chunks: Vec<&mut [f64]> = out.points.chunks_mut((qw * CHUNK).max(1)).collect();
-        let mut j_chunks: Vec<&mut [f64]> = out.jacobian.chunks_mut((jw * CHUNK).max(1)).collect();
+        let mut q_chunks: Vec<_> = out.points.chunks_mut((qw * CHUNK).max(1)).collect();
+        let mut j_chunks: Vec<_> = out.jacobian.chunks_mut((jw * CHUNK).max(1)).collect();
         q_chunks.resize_with(m.div_ceil(CHUNK), || &mut []);
         j_chunks.resize_with(m.div_ceil(CHUNK), || &mut []);
         points
@@ -284,49 +390,65 @@ pub fn evaluate(
             .zip(out.s.par_chunks_mut(CHUNK))
             .zip(q_chunks.into_par_iter())
             .zip(j_chunks.into_par_iter())
-            .for_each(|((((pc, dc), sc), qc), jc)| {
-                let mut b = Block::new();
-                for (k0, pb) in pc.chunks(BLOCK).enumerate().map(|(n, pb)| (n * BLOCK, pb)) {
-                    b.fill(pb, &c, &v, inv_vv, net);
-                    dc[k0..k0 + b.n].copy_from_slice(&b.d[..b.n]);
-                    sc[k0..k0 + b.n].copy_from_slice(&b.s[..b.n]);
-                    for i in 0..b.n {
-                        let k = k0 + i;
-                        if qw > 0 {
-                            qc[3 * k..3 * k + 3].copy_from_slice(&point_q(&b, i, &pb[i], &v));
-                        }
-                        if jw > 0 {
-                            jc[18 * k..18 * k + 18].copy_from_slice(&point_jacobian(&b, i, &v));
-                        }
-                    }
-                }
-            });
+            .map(|((((pc, depth), s), points), jacobian)| {
+                let o = Outputs {
+                    depth,
+                    s,
+                    points,
+                    jacobian,
+                };
+                run(pc, &c, &v, inv_vv, net, o)
+            })
+            .reduce(|| true, |a, b| a && b)
     } else {
-        out.depth.reserve_exact(m);
-        out.s.reserve_exact(m);
-        if want.points {
-            out.points.reserve_exact(3 * m);
-        }
-        if want.jacobian {
-            out.jacobian.reserve_exact(18 * m);
-        }
-        let mut b = Block::new();
-        for pb in points.chunks(BLOCK) {
-            b.fill(pb, &c, &v, inv_vv, net);
-            out.depth.extend_from_slice(&b.d[..b.n]);
-            out.s.extend_from_slice(&b.s[..b.n]);
-            for i in 0..b.n {
-                if want.points {
-                    out.points.extend_from_slice(&point_q(&b, i, &pb[i], &v));
-                }
-                if want.jacobian {
-                    out.jacobian.extend_from_slice(&point_jacobian(&b, i, &v));
-                }
-            }
-        }
+        run(points, &c, &v, inv_vv, net, out)
+    };
+    if !finite {
+        return Err(CoreError::Numerical(
+            "predicted depth is not finite: the points are too far out for the depth model".into(),
+        ));
     }
-    check_finite("predicted depth", &out.depth).map_err(|e| CoreError::Numerical(e.to_string()))?;
-    Ok(out)
+    Ok(())
+}
+
+/// [`evaluate_into`] into fresh buffers (nothing is zero-filled first).
+pub fn evaluate(
+    points: &[[f64; 3]],
+    cfg: &Config,
+    net: &DepthNet,
+    parallel: bool,
+    want: Want,
+) -> Result<Evaluation> {
+    let m = points.len();
+    let nq = if want.points { 3 * m } else { 0 };
+    let nj = if want.jacobian { 18 * m } else { 0 };
+    let mut e = Evaluation {
+        points: Vec::with_capacity(nq),
+        depth: Vec::with_capacity(m),
+        s: Vec::with_capacity(m),
+        jacobian: Vec::with_capacity(nj),
+    };
+    evaluate_into(
+        points,
+        cfg,
+        net,
+        parallel,
+        Outputs {
+            depth: &mut e.depth.spare_capacity_mut()[..m],
+            s: &mut e.s.spare_capacity_mut()[..m],
+            points: &mut e.points.spare_capacity_mut()[..nq],
+            jacobian: &mut e.jacobian.spare_capacity_mut()[..nj],
+        },
+    )?;
+    // SAFETY: evaluate_into returned Ok, so it wrote the first m, nq and nj elements of
+    // these buffers, whose capacities are at least that.
+    unsafe {
+        e.depth.set_len(m);
+        e.s.set_len(m);
+        e.points.set_len(nq);
+        e.jacobian.set_len(nj);
+    }
+    Ok(e)
 }
 
 /// Forward kinematics for all points. `parallel` lets large M use rayon's pool.
@@ -422,7 +544,19 @@ impl Accum {
     }
 }
 
-fn accumulate(
+simd_dispatch! {
+    /// [`accumulate_body`] at the widest vector width the CPU offers.
+    fn accumulate => accumulate_body(
+        points: &[[f64; 3]],
+        targets: &[[f64; 3]],
+        c: &Vector3<f64>,
+        v: &Vector3<f64>,
+        net: &DepthNet,
+    ) -> Accum
+}
+
+#[inline(always)]
+fn accumulate_body(
     points: &[[f64; 3]],
     targets: &[[f64; 3]],
     c: &Vector3<f64>,
@@ -519,6 +653,44 @@ pub fn normal_equations_unchecked(
     }
 }
 
+simd_dispatch! {
+    /// [`cost_part_body`] at the widest vector width the CPU offers.
+    fn cost_part => cost_part_body(
+        ps: &[[f64; 3]],
+        qs: &[[f64; 3]],
+        c: &Vector3<f64>,
+        v: &Vector3<f64>,
+        net: &DepthNet,
+    ) -> f64
+}
+
+/// sum |q_k - q*_k|^2 over one run of points.
+#[inline(always)]
+fn cost_part_body(
+    ps: &[[f64; 3]],
+    qs: &[[f64; 3]],
+    c: &Vector3<f64>,
+    v: &Vector3<f64>,
+    net: &DepthNet,
+) -> f64 {
+    let inv_vv = 1.0 / v.norm_squared();
+    let mut f = 0.0;
+    let mut b = Block::new();
+    for (pb, tb) in ps.chunks(BLOCK).zip(qs.chunks(BLOCK)) {
+        b.fill(pb, c, v, inv_vv, net);
+        for i in 0..b.n {
+            let (p, q, d) = (&pb[i], &tb[i], b.d[i]);
+            let (rx, ry, rz) = (
+                p[0] + d * v.x - q[0],
+                p[1] + d * v.y - q[1],
+                p[2] + d * v.z - q[2],
+            );
+            f += rx * rx + ry * ry + rz * rz;
+        }
+    }
+    f
+}
+
 /// F(X) = sum |q_k(X) - q*_k|^2 alone (line searches need no derivatives).
 pub fn cost_unchecked(
     points: &[[f64; 3]],
@@ -528,24 +700,7 @@ pub fn cost_unchecked(
     parallel: bool,
 ) -> f64 {
     let (c, v) = (cfg.center, cfg.direction);
-    let inv_vv = 1.0 / v.norm_squared();
-    let part = |ps: &[[f64; 3]], qs: &[[f64; 3]]| -> f64 {
-        let mut f = 0.0;
-        let mut b = Block::new();
-        for (pb, tb) in ps.chunks(BLOCK).zip(qs.chunks(BLOCK)) {
-            b.fill(pb, &c, &v, inv_vv, net);
-            for i in 0..b.n {
-                let (p, q, d) = (&pb[i], &tb[i], b.d[i]);
-                let (rx, ry, rz) = (
-                    p[0] + d * v.x - q[0],
-                    p[1] + d * v.y - q[1],
-                    p[2] + d * v.z - q[2],
-                );
-                f += rx * rx + ry * ry + rz * rz;
-            }
-        }
-        f
-    };
+    let part = |ps: &[[f64; 3]], qs: &[[f64; 3]]| cost_part(ps, qs, &c, &v, net);
     if use_parallel(points.len(), parallel) {
         let parts: Vec<f64> = points
             .par_chunks(CHUNK)
@@ -722,5 +877,129 @@ mod tests {
     fn degenerate_direction_is_rejected() {
         assert!(Config::new([0.0; 3], [0.0, 0.0, 1e-12]).is_err());
         assert!(Config::new([f64::NAN, 0.0, 0.0], [0.0, 0.0, -1.0]).is_err());
+    }
+
+    /// Fresh output buffers for m points, every slot wanted.
+    fn buffers(m: usize) -> [Vec<MaybeUninit<f64>>; 4] {
+        [
+            vec![MaybeUninit::new(f64::NAN); m],
+            vec![MaybeUninit::new(f64::NAN); m],
+            vec![MaybeUninit::new(f64::NAN); 3 * m],
+            vec![MaybeUninit::new(f64::NAN); 18 * m],
+        ]
+    }
+
+    fn out(x: &mut [Vec<MaybeUninit<f64>>; 4]) -> Outputs<'_> {
+        let [d, s, q, j] = x;
+        Outputs {
+            depth: d,
+            s,
+            points: q,
+            jacobian: j,
+        }
+    }
+
+    fn bits(b: &[Vec<MaybeUninit<f64>>; 4]) -> Vec<u64> {
+        // SAFETY: the buffers were created initialised (NaN) and written with values only.
+        b.iter()
+            .flat_map(|v| v.iter().map(|x| unsafe { x.assume_init() }.to_bits()))
+            .collect()
+    }
+
+    #[test]
+    fn vector_width_dispatch_gives_the_baseline_bits() {
+        // `run` and friends take the AVX2 build where the CPU has it; the *_body calls
+        // below are inlined here, into the baseline build. No FMA, no reordered sums: the
+        // two must agree to the last bit, also for a ragged last block and several H.
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for (h, m) in [(1, 1), (1, 130), (3, 64), (6, 257)] {
+            let n = net(h, &mut rng);
+            let (mut pts, cfg) = setup(&mut rng, m);
+            pts[0] = [cfg.center.x, cfg.center.y, cfg.center.z]; // on the axis: s = 0
+            let (c, v) = (cfg.center, cfg.direction);
+            let inv_vv = 1.0 / v.norm_squared();
+            let (mut a, mut b) = (buffers(m), buffers(m));
+            assert!(run(&pts, &c, &v, inv_vv, &n, out(&mut a)));
+            assert!(run_body(&pts, &c, &v, inv_vv, &n, out(&mut b)));
+            assert_eq!(bits(&a), bits(&b), "H = {h}, M = {m}");
+            let tg: Vec<[f64; 3]> = pts.iter().map(|p| [p[0], p[1], p[2] - 0.3]).collect();
+            let (x, y) = (
+                accumulate(&pts, &tg, &c, &v, &n),
+                accumulate_body(&pts, &tg, &c, &v, &n),
+            );
+            assert_eq!(x.a1, y.a1);
+            assert_eq!(x.a3, y.a3);
+            assert_eq!(x.jtr, y.jtr);
+            assert_eq!(x.cost.to_bits(), y.cost.to_bits());
+            assert_eq!(
+                cost_part(&pts, &tg, &c, &v, &n).to_bits(),
+                cost_part_body(&pts, &tg, &c, &v, &n).to_bits()
+            );
+        }
+    }
+
+    #[test]
+    fn evaluate_into_checks_buffers_and_fills_every_slot() {
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let n = net(3, &mut rng);
+        let (pts, cfg) = setup(&mut rng, 100);
+        let mut b = buffers(100);
+        let [d, s, q, j] = &mut b;
+        let bad = evaluate_into(
+            &pts,
+            &cfg,
+            &n,
+            false,
+            Outputs {
+                depth: d,
+                s,
+                points: &mut q[..299],
+                jacobian: j,
+            },
+        );
+        assert!(
+            matches!(bad, Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "points"),
+            "{bad:?}"
+        );
+        evaluate_into(
+            &pts,
+            &cfg,
+            &n,
+            false,
+            Outputs {
+                depth: d,
+                s,
+                points: q,
+                jacobian: j,
+            },
+        )
+        .unwrap();
+        assert!(bits(&b).iter().all(|&x| f64::from_bits(x).is_finite()));
+        let e = evaluate(
+            &pts,
+            &cfg,
+            &n,
+            false,
+            Want {
+                points: true,
+                jacobian: true,
+            },
+        )
+        .unwrap();
+        let flat: Vec<u64> = [&e.depth, &e.s, &e.points, &e.jacobian]
+            .iter()
+            .flat_map(|v| v.iter().map(|x| x.to_bits()))
+            .collect();
+        assert_eq!(flat, bits(&b));
+    }
+
+    #[test]
+    fn overflowing_depth_is_an_error_not_a_nan() {
+        // w1 = 0 with s = inf gives 0 * inf = NaN inside the net.
+        let n =
+            DepthNet::new(vec![0.0], vec![0.0], vec![1.0], 0.0, [0.0, 1.0], [0.0, 1.0]).unwrap();
+        let cfg = Config::new([0.0; 3], [0.0, 0.0, -1.0]).unwrap();
+        let e = forward(&[[1e300, 1e300, 0.0]], &cfg, &n, false);
+        assert!(matches!(e, Err(CoreError::Numerical(_))), "{e:?}");
     }
 }
