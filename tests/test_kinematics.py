@@ -152,6 +152,44 @@ def test_parallel_path_matches_serial(rng):
     np.testing.assert_array_equal(ja, jb)
 
 
+@pytest.mark.parametrize("m", [50, 6_000])
+def test_outputs_are_fresh_arrays_of_their_own(rng, m):
+    # The core writes into empty numpy arrays (and reads C-contiguous input in place):
+    # each output must own its memory, alias nothing, and leave the input untouched.
+    model = random_model(rng)
+    pre = random_surface(rng, m)
+    keep = pre.copy()
+    c, v = random_config(rng)
+    q, d, s, jac = predict_cavity(pre, c, v, model, jacobian=True)
+    ref = predict_cavity(pre.copy(order="F"), c, v, model, jacobian=True)
+    for a, b in zip((q, d, s, jac), ref):
+        assert a.flags.c_contiguous and a.flags.writeable
+        assert a.dtype == np.float64 and np.isfinite(a).all()
+        np.testing.assert_array_equal(a, b)
+    arrays = (pre, q, d, s, jac)
+    for i, a in enumerate(arrays):
+        for b in arrays[i + 1 :]:
+            assert not np.shares_memory(a, b)
+    q[:] = 0.0
+    np.testing.assert_array_equal(pre, keep)
+
+
+@pytest.mark.parametrize("m", [50, 6_000])
+def test_non_finite_row_is_named_on_both_paths(m):
+    # below and above the size from which the GIL is released
+    pre = np.zeros((m, 3))
+    pre[m - 7, 1] = np.nan
+    for fn in (predict_cavity, cavity_jacobian):
+        with pytest.raises(ValueError, match=f"pre_points: row {m - 7} holds a non-finite value"):
+            fn(pre, np.zeros(3), [0, 0, -1.0], DepthModel(**GOOD))
+
+
+def test_overflowing_depth_raises_instead_of_returning_nan():
+    flat = DepthModel([0.0], [0.0], [1.0], 0.0, [0.0, 1.0], [0.0, 1.0])  # 0 * inf inside the net
+    with pytest.raises(RuntimeError, match="not finite"):
+        predict_cavity([[1e300, 1e300, 0.0]], np.zeros(3), [0, 0, -1.0], flat)
+
+
 @pytest.mark.parametrize("hidden", [1, 3, 6])
 def test_json_round_trip_is_exact(tmp_path, rng, hidden):
     model = random_model(rng, hidden)

@@ -157,6 +157,9 @@ def test_dp_kernel_rejects_bad_input():
         _core.surface_paths(np.zeros((1, 3, 4), np.float32), table, np.zeros((1, 5), np.float32), 1.0, 1.0)
     with pytest.raises(ValueError, match="contiguous"):
         _core.surface_paths(np.zeros((1, 4, 6), np.float32)[:, :, ::2], table)
+    # Fortran order is contiguous too, but its flat order is not the kernel's: refused
+    with pytest.raises(ValueError, match="cost: expected a C-contiguous"):
+        _core.surface_paths(np.asfortranarray(np.zeros((2, 4, 6), np.float32)), table)
 
 
 def test_stack_continuity_across_bscans_helps_in_heavy_noise():

@@ -1,15 +1,16 @@
 //! Where numpy meets the core. Arrays arrive as any-strided float64 views
-//! (C-contiguous or not); the core takes row-major `[f64; 3]` rows, so each
-//! (M, 3) array is copied once into a `Vec<[f64; 3]>` here, and only here.
+//! (C-contiguous or not); the core takes row-major `[f64; 3]` rows, so a
+//! C-contiguous (M, 3) array is read in place and any other is copied once, here.
 //! Errors are mapped once: `InvalidArgument` -> `ValueError`,
 //! `Numerical` -> `RuntimeError`, and a panic is caught and raised as
 //! `RuntimeError` so that no `PanicException` reaches Python.
 
 use crate::error::CoreError;
 use numpy::ndarray::Ix2;
-use numpy::PyReadonlyArrayDyn;
+use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
+use std::borrow::Cow;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 pub fn to_py(e: CoreError) -> PyErr {
@@ -52,6 +53,23 @@ pub fn detached<T: Send>(
     })
 }
 
+/// Point counts from which the kinematics bindings release the GIL: below it, the release
+/// and the re-acquisition cost more than the work.
+pub const DETACH_MIN: usize = 4_096;
+
+/// Runs a core computation, without the GIL when `detach`, mapping its error and catching panics.
+pub fn run_core<T: Send>(
+    py: Python<'_>,
+    detach: bool,
+    f: impl FnOnce() -> crate::Result<T> + Send,
+) -> PyResult<T> {
+    if detach {
+        detached(py, f)
+    } else {
+        guard(|| f().map_err(to_py))
+    }
+}
+
 fn shape_str(shape: &[usize]) -> String {
     let parts: Vec<String> = shape.iter().map(|s| s.to_string()).collect();
     if parts.len() == 1 {
@@ -61,15 +79,22 @@ fn shape_str(shape: &[usize]) -> String {
     }
 }
 
-/// An (M, 3) float64 array as rows; checks shape and finiteness, naming `arg`.
-/// A C-contiguous array is read as one slice; any other layout goes through a 2-D view.
-pub fn points(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 3]>> {
-    let v = a.as_array();
-    let sh = v.shape().to_vec();
+/// An (M, 3) float64 array as rows (borrowed when C-contiguous); checks shape and
+/// finiteness, naming `arg`.
+pub fn points<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow<'a, [[f64; 3]]>> {
+    let out = rows(arg, a)?;
+    crate::kinematics::check_points(arg, &out).map_err(to_py)?;
+    Ok(out)
+}
+
+/// An (M, 3) float64 array as rows, checking the shape only (the core checks finiteness):
+/// a C-contiguous array is borrowed as it is, any other layout is copied once.
+pub fn rows<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow<'a, [[f64; 3]]>> {
+    let sh = a.shape();
     if sh.len() != 2 || sh[1] != 3 {
         return Err(PyValueError::new_err(format!(
             "{arg}: expected (M, 3), got {}",
-            shape_str(&sh)
+            shape_str(sh)
         )));
     }
     if sh[0] == 0 {
@@ -77,25 +102,19 @@ pub fn points(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 
             "{arg}: expected (M, 3) with M >= 1, got (0, 3)"
         )));
     }
-    let out: Vec<[f64; 3]> = match v.as_slice() {
-        Some(flat) => flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        None => {
-            let v2 = v
-                .into_dimensionality::<Ix2>()
-                .map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))?;
-            v2.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect()
+    // as_slice() also takes a Fortran-ordered array, whose flat order is not rows: ask for C.
+    if a.is_c_contiguous() {
+        if let Ok(flat) = a.as_slice() {
+            return Ok(Cow::Borrowed(flat.as_chunks::<3>().0));
         }
-    };
-    if let Some(k) = out
-        .iter()
-        .position(|p| !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()))
-    {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: row {k} holds a non-finite value {:?}",
-            out[k]
-        )));
     }
-    Ok(out)
+    let v = a
+        .as_array()
+        .into_dimensionality::<Ix2>()
+        .map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))?;
+    Ok(Cow::Owned(
+        v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect(),
+    ))
 }
 
 /// A float64 vector of fixed length N, finite, naming `arg`.

@@ -1,14 +1,23 @@
 //! Bindings of the forward kinematics, its Jacobian and the Gauss-Newton products.
+//!
+//! The outputs are numpy arrays allocated empty (numpy's allocator, which asks the kernel
+//! for huge pages on large buffers) and written once by the core; below
+//! [`DETACH_MIN`] points the GIL is kept, as releasing it costs more than the work.
 
-use super::convert::{detached, points, vector};
+use super::convert::{rows, run_core, vector, DETACH_MIN};
 use super::depth::PyDepthNet;
-use crate::kinematics::{self, Config, Want};
-use numpy::ndarray::{Array1, Array2};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArrayDyn};
+use crate::kinematics::{self, Config, Outputs};
+use numpy::ndarray::{Array1, Array2, Dimension};
+use numpy::{
+    IntoPyArray, PyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArrayDyn,
+};
+use numpy::{PyUntypedArrayMethods, ToPyArray};
 use pyo3::prelude::*;
+use std::mem::MaybeUninit;
 
 type Arr1<'py> = Bound<'py, PyArray1<f64>>;
 type Arr2<'py> = Bound<'py, PyArray2<f64>>;
+type Arr3<'py> = Bound<'py, PyArray3<f64>>;
 
 fn config(
     center: &PyReadonlyArrayDyn<'_, f64>,
@@ -19,28 +28,69 @@ fn config(
     Config::new(c, v).map_err(super::convert::to_py)
 }
 
-fn array<D: numpy::ndarray::Dimension, Sh: numpy::ndarray::ShapeBuilder<Dim = D>>(
-    shape: Sh,
-    v: Vec<f64>,
-) -> PyResult<numpy::ndarray::Array<f64, D>> {
-    numpy::ndarray::Array::from_shape_vec(shape, v)
-        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(format!("internal error: {e}")))
+/// The buffer of a fresh array from [`PyArray::new`], as the core's output type.
+///
+/// # Safety
+/// `a` must be C-contiguous and nothing else may reference its data while the slice lives.
+#[allow(clippy::mut_from_ref)] // the handle is shared, the data is ours to fill (see Safety)
+unsafe fn buffer<'a, D: Dimension>(
+    a: &'a Bound<'_, PyArray<f64, D>>,
+) -> &'a mut [MaybeUninit<f64>] {
+    let n = a.len();
+    if n == 0 {
+        return &mut [];
+    }
+    // SAFETY: the data of a C-contiguous float64 array of n elements is n aligned f64
+    // slots; MaybeUninit<f64> has the layout of f64 and no validity requirement.
+    unsafe { std::slice::from_raw_parts_mut(a.data().cast::<MaybeUninit<f64>>(), n) }
 }
 
-fn run<'py>(
+/// q, d, s and J (when asked for) of all points, in arrays the core writes once.
+#[allow(clippy::type_complexity)]
+fn evaluate<'py>(
     py: Python<'py>,
     pre_points: &PyReadonlyArrayDyn<'py, f64>,
     center: &PyReadonlyArrayDyn<'py, f64>,
     direction: &PyReadonlyArrayDyn<'py, f64>,
     net: &PyDepthNet,
     parallel: bool,
-    want: Want,
-) -> PyResult<(usize, kinematics::Evaluation)> {
-    let pts = points("pre_points", pre_points)?;
+    (want_q, want_j): (bool, bool),
+) -> PyResult<(Option<Arr2<'py>>, Arr1<'py>, Arr1<'py>, Option<Arr3<'py>>)> {
+    let pts = rows("pre_points", pre_points)?;
     let cfg = config(center, direction)?;
-    let n = &net.inner;
-    let e = detached(py, || kinematics::evaluate(&pts, &cfg, n, parallel, want))?;
-    Ok((pts.len(), e))
+    let m = pts.len();
+    // SAFETY: fresh C-ordered arrays, uninitialised; evaluate_into writes every element
+    // before Ok, and on an error they are dropped without being read.
+    let (q, d, s, j) = unsafe {
+        (
+            want_q.then(|| PyArray2::<f64>::new(py, [m, 3], false)),
+            PyArray1::<f64>::new(py, [m], false),
+            PyArray1::<f64>::new(py, [m], false),
+            want_j.then(|| PyArray3::<f64>::new(py, [m, 3, 6], false)),
+        )
+    };
+    {
+        // SAFETY: the four arrays are fresh and distinct, and no other reference to their
+        // data exists while these slices live (this block).
+        let out = unsafe {
+            Outputs {
+                depth: buffer(&d),
+                s: buffer(&s),
+                points: q.as_ref().map_or(&mut [][..], |a| buffer(a)),
+                jacobian: j.as_ref().map_or(&mut [][..], |a| buffer(a)),
+            }
+        };
+        let n = &net.inner;
+        let pts = &*pts;
+        run_core(py, m >= DETACH_MIN, move || {
+            kinematics::evaluate_into(pts, &cfg, n, parallel, out)
+        })?;
+    }
+    Ok((q, d, s, j))
+}
+
+fn internal(what: &str) -> PyErr {
+    pyo3::exceptions::PyRuntimeError::new_err(format!("internal error: {what} not computed"))
 }
 
 /// forward(pre_points (M,3), center (3,), direction (3,), net, parallel) -> (q (M,3), d (M,), s (M,))
@@ -54,16 +104,16 @@ fn forward<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>)> {
-    let want = Want {
-        points: true,
-        jacobian: false,
-    };
-    let (m, e) = run(py, &pre_points, &center, &direction, net, parallel, want)?;
-    Ok((
-        array((m, 3), e.points)?.into_pyarray(py),
-        array(m, e.depth)?.into_pyarray(py),
-        array(m, e.s)?.into_pyarray(py),
-    ))
+    let (q, d, s, _) = evaluate(
+        py,
+        &pre_points,
+        &center,
+        &direction,
+        net,
+        parallel,
+        (true, false),
+    )?;
+    Ok((q.ok_or_else(|| internal("q"))?, d, s))
 }
 
 /// jacobian(pre_points, center, direction, net, parallel) -> (M, 3, 6), columns (p_c x,y,z, v_c x,y,z)
@@ -76,13 +126,17 @@ fn jacobian<'py>(
     direction: PyReadonlyArrayDyn<'py, f64>,
     net: &PyDepthNet,
     parallel: bool,
-) -> PyResult<Bound<'py, PyArray3<f64>>> {
-    let want = Want {
-        points: false,
-        jacobian: true,
-    };
-    let (m, e) = run(py, &pre_points, &center, &direction, net, parallel, want)?;
-    Ok(array((m, 3, 6), e.jacobian)?.into_pyarray(py))
+) -> PyResult<Arr3<'py>> {
+    let (_, _, _, j) = evaluate(
+        py,
+        &pre_points,
+        &center,
+        &direction,
+        net,
+        parallel,
+        (false, true),
+    )?;
+    j.ok_or_else(|| internal("J"))
 }
 
 /// forward_jacobian(pre_points, center, direction, net, parallel) -> (q, d, s, J (M, 3, 6)) in one pass
@@ -96,17 +150,21 @@ fn forward_jacobian<'py>(
     direction: PyReadonlyArrayDyn<'py, f64>,
     net: &PyDepthNet,
     parallel: bool,
-) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>, Bound<'py, PyArray3<f64>>)> {
-    let want = Want {
-        points: true,
-        jacobian: true,
-    };
-    let (m, e) = run(py, &pre_points, &center, &direction, net, parallel, want)?;
+) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>, Arr3<'py>)> {
+    let (q, d, s, j) = evaluate(
+        py,
+        &pre_points,
+        &center,
+        &direction,
+        net,
+        parallel,
+        (true, true),
+    )?;
     Ok((
-        array((m, 3), e.points)?.into_pyarray(py),
-        array(m, e.depth)?.into_pyarray(py),
-        array(m, e.s)?.into_pyarray(py),
-        array((m, 3, 6), e.jacobian)?.into_pyarray(py),
+        q.ok_or_else(|| internal("q"))?,
+        d,
+        s,
+        j.ok_or_else(|| internal("J"))?,
     ))
 }
 
@@ -122,17 +180,18 @@ fn normal_equations<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, f64)> {
-    let pts = points("pre_points", &pre_points)?;
-    let tg = points("targets", &targets)?;
+    let pts = rows("pre_points", &pre_points)?;
+    let tg = rows("targets", &targets)?;
     let cfg = config(&center, &direction)?;
     let n = &net.inner;
-    let ne = detached(py, || {
-        kinematics::normal_equations(&pts, &tg, &cfg, n, parallel)
+    let (pts, tg) = (&*pts, &*tg);
+    let ne = run_core(py, pts.len() >= DETACH_MIN, move || {
+        kinematics::normal_equations(pts, tg, &cfg, n, parallel)
     })?;
     // nalgebra is column-major; J^T J is symmetric, so either order reads the same.
     let jtj = Array2::from_shape_fn((6, 6), |(i, j)| ne.jtj[(i, j)]);
     let jtr = Array1::from_iter(ne.jtr.iter().copied());
-    Ok((jtj.into_pyarray(py), jtr.into_pyarray(py), ne.cost))
+    Ok((jtj.to_pyarray(py), jtr.into_pyarray(py), ne.cost))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

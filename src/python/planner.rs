@@ -279,7 +279,7 @@ fn plan<'py>(
 fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f64; 3]>>> {
     let v = a.as_array();
     match v.ndim() {
-        2 => Ok(vec![points(arg, a)?]),
+        2 => Ok(vec![points(arg, a)?.into_owned()]),
         3 => {
             let sh = v.shape();
             if sh[2] != 3 || sh[1] == 0 {

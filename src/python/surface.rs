@@ -3,13 +3,25 @@
 use super::convert::detached;
 use crate::surface::{min_cost_paths, surface_cost, CostImage, CostSettings, Prior};
 use numpy::ndarray::{Array2, Array3};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArrayDyn};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+/// The data of a C-contiguous array (as_slice() alone would also take a Fortran-ordered one).
+fn c_order<'a, T: numpy::Element>(
+    arg: &str,
+    a: &'a PyReadonlyArrayDyn<'_, T>,
+    what: &str,
+) -> PyResult<&'a [T]> {
+    let err = || PyValueError::new_err(format!("{arg}: expected a C-contiguous {what} array"));
+    if !a.is_c_contiguous() {
+        return Err(err());
+    }
+    a.as_slice().map_err(|_| err())
+}
+
 fn contiguous<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f32>) -> PyResult<&'a [f32]> {
-    a.as_slice()
-        .map_err(|_| PyValueError::new_err(format!("{arg}: expected a C-contiguous float32 array")))
+    c_order(arg, a, "float32")
 }
 
 /// Minimum-cost surface rows (n, cols) int64 through a (n, rows, cols) float32 cost stack.
@@ -89,9 +101,7 @@ fn surface_cost_stack<'py>(
     let img = contiguous("images", &images)?;
     let thr = contiguous("bright_threshold", &bright_threshold)?;
     let fl = contiguous("floor", &floor)?;
-    let pd = pad
-        .as_slice()
-        .map_err(|_| PyValueError::new_err("pad: expected a C-contiguous int64 array"))?;
+    let pd = c_order("pad", &pad, "int64")?;
     for (name, len) in [
         ("pad", pd.len()),
         ("bright_threshold", thr.len()),
