@@ -6,7 +6,7 @@ and documents.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -17,9 +17,12 @@ from .model import DepthModel
 LEVER = _core.LEVER
 
 
-@dataclass(frozen=True)
-class PredictedCavity:
-    """Result of :func:`predict_cavity`."""
+class PredictedCavity(NamedTuple):
+    """Result of :func:`predict_cavity`: a named tuple ``(points, depth, s, jacobian)``.
+
+    A tuple rather than a dataclass because it is built on every call, and a frozen
+    dataclass costs a microsecond, a tenth of the whole call at M = 660.
+    """
 
     #: Post-ablation points q_k = p_k + d_k v_c, shape (M, 3).
     points: np.ndarray
@@ -84,9 +87,9 @@ def predict_cavity(
     net = _model(model)._net
     if jacobian:
         q, d, s, jac = _core.forward_jacobian(p, c, v, net, parallel)
-        return PredictedCavity(points=q, depth=d, s=s, jacobian=jac)
+        return PredictedCavity(q, d, s, jac)
     q, d, s = _core.forward(p, c, v, net, parallel)
-    return PredictedCavity(points=q, depth=d, s=s)
+    return PredictedCavity(q, d, s)
 
 
 def cavity_jacobian(pre_points, center, direction, model, *, parallel: bool = True) -> np.ndarray:
