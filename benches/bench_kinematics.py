@@ -4,7 +4,8 @@ Run: python benches/bench_kinematics.py [--quick]
 
 numpy is pinned to one thread (its elementwise kernels are single-threaded
 anyway); the Rust core runs once single-threaded (parallel=False) and once on
-all cores (parallel=True). Each figure is the median of repeated runs.
+all cores (parallel=True). The three take turns in each round; each time is the median
+over rounds and each ratio the median of the per-round ratios.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(var, "1")
 
 import argparse  # noqa: E402
+import itertools  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -49,14 +51,34 @@ def rust_fk_jac(model, pre, c, v, parallel):
     return cav.points, cav.depth, cav.s, cav.jacobian
 
 
-def timeit(fn, repeat):
-    fn()
-    ts = []
-    for _ in range(repeat):
+def interleaved(fns, m):
+    """Median seconds per call of each fn and median per-round ratio fns[0] / fns[i].
+
+    The contenders take turns within each round (each a batch of calls lasting ~2 ms) in an
+    order that changes from round to round, so a change in machine load, and the state of
+    cache and heap one leaves to the next, hit all of them alike.
+    """
+    batch = []
+    for fn in fns:
+        fn()
         t0 = time.perf_counter()
         fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+        batch.append(max(1, int(2e-3 / max(time.perf_counter() - t0, 1e-7))))
+    rounds = max(5, min(60, int(3e7 / (m * batch[0]))))
+    per_call = [[] for _ in fns]
+    # Every order in turn: whoever follows numpy meets a cold cache and a heap glibc has
+    # just trimmed (page faults), so each contender takes that place equally often.
+    orders = list(itertools.permutations(range(len(fns))))
+    rounds = len(orders) * max(1, round(rounds / len(orders)))
+    for r in range(rounds):
+        for i in orders[r % len(orders)]:
+            fn = fns[i]
+            t0 = time.perf_counter()
+            for _ in range(batch[i]):
+                fn()
+            per_call[i].append((time.perf_counter() - t0) / batch[i])
+    t = np.array(per_call)
+    return np.median(t, axis=1), np.median(t[0] / t, axis=1)
 
 
 def main() -> None:
@@ -76,11 +98,15 @@ def main() -> None:
         qn, dn, sn, jn = numpy_fk_jac(model, pre, c, v)
         qr, dr, sr, jr = rust_fk_jac(model, pre, c, v, False)
         assert np.allclose(jn, jr, rtol=1e-10, atol=1e-12) and np.allclose(qn, qr, rtol=1e-12)
-        repeat = max(3, min(200, int(2e6 / m)))
-        tn = timeit(lambda pre=pre: numpy_fk_jac(model, pre, c, v), repeat)
-        t1 = timeit(lambda pre=pre: rust_fk_jac(model, pre, c, v, False), repeat)
-        ta = timeit(lambda pre=pre: rust_fk_jac(model, pre, c, v, True), repeat)
-        print(f"{m:>9} {tn / m * 1e9:>12.1f} {t1 / m * 1e9:>13.1f} {ta / m * 1e9:>15.1f} {tn / t1:>15.1f} {tn / ta:>10.1f}")
+        (tn, t1, ta), (_, r1, ra) = interleaved(
+            [
+                lambda pre=pre: numpy_fk_jac(model, pre, c, v),
+                lambda pre=pre: rust_fk_jac(model, pre, c, v, False),
+                lambda pre=pre: rust_fk_jac(model, pre, c, v, True),
+            ],
+            m,
+        )
+        print(f"{m:>9} {tn / m * 1e9:>12.1f} {t1 / m * 1e9:>13.1f} {ta / m * 1e9:>15.1f} {r1:>15.1f} {ra:>10.1f}")
 
 
 if __name__ == "__main__":
