@@ -1,0 +1,109 @@
+"""Robustness of the surface detector to realistic perturbations of the 18 real B-scans.
+
+Figures: ``python -m cavityplan.oct.robustness`` (README, "Robustness of the surface detector").
+
+Tolerance, from the measured figures: unperturbed, the robust detector scores a pooled MAE of
+1.09 px with 3.0 % gross columns (error > 5 px or no row). Perturbations that keep the image's
+information but add noise (speckle, additive noise of 15 and 40 grey levels, vessel shadows)
+measured MAE 1.13-1.23 px and gross 2.5-5.3 %. A case passes when it is no worse than that band
+with a little room: MAE <= 1.5 px and gross <= 6 % (twice the unperturbed share). Empty columns
+must mostly stay empty (false rows <= 5 %).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cavityplan.oct.evaluate import find_real_oct, score_real
+from cavityplan.oct.robustness import (
+    PERTURBATIONS,
+    SYNTHETIC,
+    load_real,
+    perturb,
+    score_case,
+    synthetic_case,
+)
+
+ROOT = find_real_oct(Path(__file__).resolve().parent)
+needs_real = pytest.mark.skipif(ROOT is None, reason="real OCT data not found at <repo>/../shared/data/real-oct")
+
+MAE_TOL_PX = 1.5
+GROSS_TOL = 0.06
+FALSE_TOL = 0.05
+# Cases the detector does not yet meet the tolerance on (strict: a fix must remove the entry).
+KNOWN_FAILURES = {
+    "gain0.35+offset60",
+    "gain2.5 (saturating)",
+    "gamma0.5",
+    "gamma2",
+    "linear float",
+    "linear uint16",
+    "fall-off 15 dB",
+    "rows x0.5",
+    "rows x2",
+}
+
+
+@pytest.fixture(scope="module")
+def real():
+    return load_real(ROOT)
+
+
+def _param(name):
+    marks = [needs_real]
+    if name in KNOWN_FAILURES:
+        marks.append(pytest.mark.xfail(strict=True, reason="known failure, see README robustness table"))
+    return pytest.param(name, marks=marks, id=name)
+
+
+@pytest.mark.parametrize("name", [_param(n) for n in PERTURBATIONS])
+def test_robust_detector_under_perturbation(real, name):
+    k = list(PERTURBATIONS).index(name)
+    cases = [perturb(name, img, b, 1000 * k + i) for i, (_, img, b) in enumerate(real)]
+    s = score_case(cases, "robust")
+    assert s["mae"] <= MAE_TOL_PX, s
+    assert s["gross"] <= GROSS_TOL, s
+    if np.isfinite(s["false"]):
+        assert s["false"] <= FALSE_TOL, s
+
+
+@pytest.mark.parametrize("kind", SYNTHETIC)
+def test_robust_detector_on_synthetic_non_retina(kind):
+    s = score_case([synthetic_case(kind, 77 * SYNTHETIC.index(kind) + i) for i in range(3)], "robust")
+    assert s["mae"] <= MAE_TOL_PX and s["gross"] <= GROSS_TOL, s
+
+
+@needs_real
+def test_unperturbed_case_equals_the_real_data_score(real):
+    """The study's scoring of "none" is evaluate.score_real's (same images, same convention)."""
+    cases = [perturb("none", img, b) for _, img, b in real]
+    want = score_real(ROOT, methods=("robust",))["robust"]
+    got = score_case(cases, "robust")
+    assert got["columns"] == want["columns"] == 11322
+    assert got["mae"] == pytest.approx(want["pooled_mae"], abs=1e-9)
+
+
+def _step(rows=80, cols=60, s=30.25):
+    r = np.arange(rows)[:, None]
+    return np.broadcast_to(np.clip(r - s + 0.5, 0, 1) * 200.0 + 10.0, (rows, cols)).astype(np.float32), np.full(cols, s)
+
+
+def test_perturbations_are_seeded_and_carry_the_boundary():
+    img, b = _step()
+    for name in PERTURBATIONS:
+        p1, p2 = perturb(name, img, b, seed=3), perturb(name, img, b, seed=3)
+        np.testing.assert_array_equal(p1.image, p2.image, err_msg=name)
+        assert p1.truth.shape == (p1.image.shape[1],), name
+    # geometry: the half-level crossing of the step sits where the carried boundary says
+    for name in ("rows x2", "rows x0.5", "crop top (surface 4 px)", "shift down 200 px", "flip left-right"):
+        p = perturb(name, img, b, seed=1)
+        col = p.image[:, p.image.shape[1] // 2].astype(float)
+        half = 110.0
+        i = int(np.argmax(col > half))
+        cross = i - 1 + (half - col[i - 1]) / (col[i] - col[i - 1])
+        assert cross == pytest.approx(p.truth[p.image.shape[1] // 2], abs=0.3 * max(1, p.row_scale)), name
+    p = perturb("cols x2", img, b)
+    assert p.image.shape[1] == 120 and np.allclose(p.truth, b[0])
+    with pytest.raises(KeyError, match="unknown perturbation 'blur'"):
+        perturb("blur", img, b)
