@@ -555,6 +555,23 @@ simd_dispatch! {
     ) -> Accum
 }
 
+/// Lanes of the sums in [`accumulate_body`]: two AVX2 registers' worth per sum.
+const LANES: usize = 8;
+/// Sums per point: f'^2 (1, t, t^2) e e^T (3 x 6 unique entries), d G (6), d^2,
+/// v.r G (6), d r (3) and |r|^2.
+const NSUM: usize = 35;
+
+/// acc[l] += sum of a[i] b[i] over i = l mod LANES (a, b: whole lanes). No dependence
+/// between lanes, so it vectorises; the lanes are added in a fixed order at the end.
+#[inline(always)]
+fn dot_lanes(acc: &mut [f64; LANES], a: &[f64], b: &[f64]) {
+    for (ca, cb) in a.chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
+        for l in 0..LANES {
+            acc[l] += ca[l] * cb[l];
+        }
+    }
+}
+
 #[inline(always)]
 fn accumulate_body(
     points: &[[f64; 3]],
@@ -564,42 +581,102 @@ fn accumulate_body(
     net: &DepthNet,
 ) -> Accum {
     let inv_vv = 1.0 / v.norm_squared();
-    let mut acc = Accum::zero();
+    // Per block, the per-point factors in structure-of-arrays form, then each of the
+    // NSUM sums as a lane-wise dot product. The result does not depend on the split of
+    // M over threads (fixed chunks) and is the same in both vector-width builds.
+    let mut acc = [[0.0; LANES]; NSUM];
     let mut b = Block::new();
+    let z = [0.0; BLOCK];
+    let (mut r, mut e6, mut g) = ([z; 3], [z; 6], [z; 6]);
+    let (mut w, mut wt, mut wtt, mut vr) = (z, z, z, z);
     for (pb, tb) in points.chunks(BLOCK).zip(targets.chunks(BLOCK)) {
         b.fill(pb, c, v, inv_vv, net);
-        for i in 0..b.n {
-            let (p, qs) = (&pb[i], &tb[i]);
-            let (d, fp, t) = (b.d[i], b.fp[i], b.t[i]);
-            let eh = Vector3::new(b.ex[i], b.ey[i], b.ez[i]);
-            let r = Vector3::new(
-                p[0] + d * v.x - qs[0],
-                p[1] + d * v.y - qs[1],
-                p[2] + d * v.z - qs[2],
-            );
-            let ee = eh * eh.transpose() * (fp * fp);
-            acc.a1 += ee;
-            acc.a2 += ee * t;
-            acc.a3 += ee * (t * t);
-            let g = Vector6::new(
-                -fp * eh.x,
-                -fp * eh.y,
-                -fp * eh.z,
-                -fp * t * eh.x,
-                -fp * t * eh.y,
-                -fp * t * eh.z,
-            );
-            acc.gsum += g * d;
-            acc.d2 += d * d;
-            let vr = v.dot(&r);
-            acc.jtr += g * vr;
-            acc.jtr[3] += d * r.x;
-            acc.jtr[4] += d * r.y;
-            acc.jtr[5] += d * r.z;
-            acc.cost += r.norm_squared();
+        let n = b.n;
+        // Pad the last lanes with a zero-weight point: every sum has a factor f', d or r.
+        let nn = n.next_multiple_of(LANES);
+        for i in n..nn {
+            (b.fp[i], b.d[i], b.t[i]) = (0.0, 0.0, 0.0);
+            (b.ex[i], b.ey[i], b.ez[i]) = (0.0, 0.0, 0.0);
+        }
+        for i in 0..n {
+            let (p, q, d) = (&pb[i], &tb[i], b.d[i]);
+            r[0][i] = p[0] + d * v.x - q[0];
+            r[1][i] = p[1] + d * v.y - q[1];
+            r[2][i] = p[2] + d * v.z - q[2];
+        }
+        for rk in r.iter_mut() {
+            rk[n..nn].fill(0.0);
+        }
+        // Structure-of-arrays only from here on, so that the loop vectorises.
+        for i in 0..nn {
+            let (fp, t) = (b.fp[i], b.t[i]);
+            let (ex, ey, ez) = (b.ex[i], b.ey[i], b.ez[i]);
+            w[i] = fp * fp;
+            wt[i] = w[i] * t;
+            wtt[i] = wt[i] * t;
+            let ee = [ex * ex, ex * ey, ex * ez, ey * ey, ey * ez, ez * ez];
+            // G = -f' (e_hat, t e_hat)
+            let gg = [
+                -fp * ex,
+                -fp * ey,
+                -fp * ez,
+                -fp * t * ex,
+                -fp * t * ey,
+                -fp * t * ez,
+            ];
+            for k in 0..6 {
+                e6[k][i] = ee[k];
+                g[k][i] = gg[k];
+            }
+            vr[i] = v.x * r[0][i] + v.y * r[1][i] + v.z * r[2][i];
+        }
+        let d = &b.d[..nn];
+        for k in 0..6 {
+            let e = &e6[k][..nn];
+            dot_lanes(&mut acc[k], &w[..nn], e);
+            dot_lanes(&mut acc[6 + k], &wt[..nn], e);
+            dot_lanes(&mut acc[12 + k], &wtt[..nn], e);
+            dot_lanes(&mut acc[18 + k], d, &g[k][..nn]);
+            dot_lanes(&mut acc[25 + k], &vr[..nn], &g[k][..nn]);
+        }
+        dot_lanes(&mut acc[24], d, d);
+        for k in 0..3 {
+            let rk = &r[k][..nn];
+            dot_lanes(&mut acc[31 + k], d, rk);
+            dot_lanes(&mut acc[34], rk, rk);
         }
     }
-    acc
+    let mut sum = [0.0; NSUM];
+    for (s, a) in sum.iter_mut().zip(&acc) {
+        *s = a.iter().sum();
+    }
+    let sym = |o: usize| {
+        Matrix3::new(
+            sum[o],
+            sum[o + 1],
+            sum[o + 2],
+            sum[o + 1],
+            sum[o + 3],
+            sum[o + 4],
+            sum[o + 2],
+            sum[o + 4],
+            sum[o + 5],
+        )
+    };
+    let six = |o: usize| Vector6::from_column_slice(&sum[o..o + 6]);
+    let mut jtr = six(25);
+    jtr[3] += sum[31];
+    jtr[4] += sum[32];
+    jtr[5] += sum[33];
+    Accum {
+        a1: sym(0),
+        a2: sym(6),
+        a3: sym(12),
+        gsum: six(18),
+        d2: sum[24],
+        jtr,
+        cost: sum[34],
+    }
 }
 
 /// J^T J, J^T r and F in one pass over the points, without materialising J.
