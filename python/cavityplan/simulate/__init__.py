@@ -20,6 +20,7 @@ from .dataset import (
     simulate_dataset,
     write_cavity,
 )
+from .families import FAMILIES, Family, family_settings
 from .physics import BEAM, LASER, TISSUES
 from .render import OctSettings
 from .surfaces import HeightMapSurface, PlaneSurface
@@ -27,11 +28,13 @@ from .truth import Truth, read_truth
 
 __all__ = [
     "BEAM",
+    "FAMILIES",
     "LASER",
     "MODELS",
     "QUICK_MODELS",
     "QUICK_SETTINGS",
     "TISSUES",
+    "Family",
     "HeightMapSurface",
     "Model",
     "OctSettings",
@@ -39,6 +42,7 @@ __all__ = [
     "ScanSettings",
     "SimulatedCavity",
     "Truth",
+    "family_settings",
     "incident_vector_for",
     "model_summary",
     "read_truth",

@@ -25,7 +25,8 @@ from types import MappingProxyType
 import cv2
 import numpy as np
 
-from .physics import TISSUES, Tissue, ablation_depth, realise_shot
+from .families import get_family
+from .physics import BEAM, LASER, TISSUES, Tissue, ablation_depth, realise_shot
 from .render import OctSettings, render_bscan
 from .surfaces import curved_surface, tilted_plane
 from .truth import Truth
@@ -214,6 +215,7 @@ def simulate_cavity(
     seed: int = 0,
     surface: str = "plane",
     settings: ScanSettings | None = None,
+    family: str = "default",
 ) -> SimulatedCavity:
     """Simulates one cavity: the shot, its answer key and (lazily) its OCT volume.
 
@@ -229,12 +231,19 @@ def simulate_cavity(
     surface : {"plane", "curved"}
         Pre-ablation surface: a slightly tilted plane (the paper) or a curved one.
     settings : ScanSettings, optional
+        Some families need a wider field or a deeper window: see
+        :func:`cavityplan.simulate.families.family_settings`.
+    family : str
+        The ablation/phantom physics (:data:`cavityplan.simulate.families.FAMILIES`):
+        ``"default"`` or an alternative (flat-top beam, steady-state law, berm, elliptical
+        spot, strongly tilted or curved surface, shallow, deep, another tissue). Families
+        with their own surface (``tilted``, ``curved``) need ``surface="plane"`` here.
 
     Raises
     ------
     ValueError
-        Unknown model, index out of 1..6, negative seed, unknown surface, invalid
-        settings, a field too small for the cavity or too few rows for its depth.
+        Unknown model, index out of 1..6, negative seed, unknown surface or family,
+        invalid settings, a field too small for the cavity or too few rows for its depth.
     """
     m = _model(model)
     i = _check_index(index)
@@ -245,6 +254,11 @@ def simulate_cavity(
     if not isinstance(s, ScanSettings):
         raise TypeError(f"settings: expected a ScanSettings, got {type(s).__name__}")
     s.validate()
+    fam = get_family(family)
+    if surface != "plane" and (fam.plane_tilt_deg is not None or fam.curvature_radius_mm is not None):
+        raise ValueError(f"surface: family {fam.name!r} draws its own pre-surface; pass surface='plane', got {surface!r}")
+    # Every family draws from the same streams (layout jitter, surface, noise, artefacts), so
+    # families compare paired: what differs between them is the physics alone.
     ss = np.random.SeedSequence([seed, _MODEL_INDEX[m.name], i, _SURFACES.index(surface)])
     phys_ss, surf_ss, render_ss = ss.spawn(3)
     rng = np.random.default_rng(phys_ss)
@@ -255,17 +269,29 @@ def simulate_cavity(
     x0 = y0 = -0.5 * s.field_mm
     xs_img = x0 + s.lateral_spacing_mm * np.arange(cols)
     ys_img = y0 + s.bscan_spacing_mm * np.arange(nb)
-    if surface == "plane":
+    tissue, beam, laser = fam.apply(m.tissue, BEAM, LASER)
+    if fam.curvature_radius_mm is not None:
+        surf = curved_surface(srng, xs_img, ys_img, radii=fam.curvature_radius_mm)
+    elif fam.plane_tilt_deg is not None:
+        lo, hi = fam.plane_tilt_deg
+        for _ in range(200):
+            surf = tilted_plane(srng, hi, min_tilt_deg=lo)
+            if fam.max_incidence_deg is None or math.degrees(math.acos(min(1.0, -float(v @ surf.normal)))) <= fam.max_incidence_deg:
+                break
+        else:
+            raise ValueError(f"family {fam.name!r}: no plane tilt of {lo}-{hi} deg meets the beam within {fam.max_incidence_deg} deg")
+    elif surface == "plane":
         surf = tilted_plane(srng)
     else:
         surf = curved_surface(srng, xs_img, ys_img)
+    energy = m.energy_J * fam.energy_scale
     cxy = rng.uniform(-0.15, 0.15, 2)
     center = np.array([cxy[0], cxy[1], float(surf.z(cxy[0], cxy[1]))])
     x1 = float(max(xs_img[-1], ys_img[-1]))
     nd = int(math.floor((x1 - x0) / s.depth_step_mm + 1e-9)) + 1
     xs_d = x0 + s.depth_step_mm * np.arange(nd)
-    shot = realise_shot(rng, m.tissue, m.energy_J)
-    depth, info = ablation_depth(rng, m.tissue, shot, surf, center, v, xs_d, xs_d)
+    shot = realise_shot(rng, tissue, energy, laser, beam)
+    depth, info = ablation_depth(rng, tissue, shot, surf, center, v, xs_d, xs_d, laser=laser, law=fam.law)
     edge = np.concatenate([depth[0], depth[-1], depth[:, 0], depth[:, -1]])
     if np.any(np.abs(edge) > 1e-4):
         raise ValueError(
@@ -276,7 +302,7 @@ def simulate_cavity(
     XI, YI = np.meshgrid(xs_img, ys_img)
     Zpost = truth.post_surface_z(XI, YI)
     origin_z = float(Zpost.max()) + s.top_margin_mm + float(rng.uniform(0.0, 0.03))
-    n = m.tissue.group_index
+    n = tissue.group_index
     tail_mm = 0.15  # physical tissue to keep visible below the deepest floor
     need = (origin_z - float(Zpost.min())) / s.axial_spacing_mm + tail_mm * n / s.axial_spacing_mm
     if need > s.rows:
@@ -311,7 +337,7 @@ def simulate_cavity(
                 axial_spacing_mm=s.axial_spacing_mm,
                 lateral_spacing_mm=s.lateral_spacing_mm,
                 refractive_index=n,
-                attenuation_per_mm=m.tissue.attenuation_per_mm,
+                attenuation_per_mm=tissue.attenuation_per_mm,
                 oct=oct_,
                 gain_db=gain_db,
                 reference_row=ref_row,
@@ -334,10 +360,11 @@ def simulate_cavity(
         "generator": "cavityplan.simulate",
         "model": m.name,
         "tissue": m.tissue.name,
-        "energy_J": m.energy_J,
+        "energy_J": energy,
         "index": i,
         "seed": seed,
         "surface": surface,
+        "family": fam.to_json(),
         "layout": {"galvo_height_mm": GALVO_HEIGHT_MM, "target_mm": [float(t) for t in target]},
         "shot": shot.to_json(),
         "summary": {k: (round(v_, 6) if isinstance(v_, float) else v_) for k, v_ in info.items()},
@@ -355,10 +382,11 @@ def simulate_cavity(
         "laser": {"incident_vector": [float(c) for c in v]},
         "labels": {
             "tissue": m.tissue.name,
-            "energy_J": m.energy_J,
+            "energy_J": energy,
             "cavity_index": i,
             "model": m.name,
             "surface": surface,
+            "family": fam.name,
             "source": "cavityplan.simulate",
             "seed": seed,
         },
@@ -438,10 +466,10 @@ def _prepare_output(out: Path, overwrite: bool) -> None:
 
 
 def _task(args):
-    out, model, index, seed, surface, settings = args
+    out, model, index, seed, surface, settings, family = args
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
-    sim = simulate_cavity(model, index, seed=seed, surface=surface, settings=settings)
+    sim = simulate_cavity(model, index, seed=seed, surface=surface, settings=settings, family=family)
     info = write_cavity(Path(out) / model / f"cavity-{index}", sim, keep_bscan=sim.settings.n_bscans // 2)
     info["depth_map"] = sim.truth.depth_map.astype(np.float32)
     info["extent"] = [sim.truth.x0, sim.truth.grid_x[-1], sim.truth.y0, sim.truth.grid_y[-1]]
@@ -462,6 +490,7 @@ def simulate_dataset(
     workers: int | None = None,
     preview: bool = False,
     settings: ScanSettings | None = None,
+    family: str = "default",
 ) -> Path:
     """Simulates the phantom dataset and writes it in the scan format.
 
@@ -490,6 +519,10 @@ def simulate_dataset(
         Also write ``out/preview/<model>-bscans.png`` and ``<model>-depth.png``.
     settings : ScanSettings, optional
         Overrides the scan settings (``quick`` then only changes the default models).
+        Without it, the default (or quick) settings are widened/deepened as the family
+        needs (:func:`cavityplan.simulate.families.family_settings`).
+    family : str
+        Ablation/phantom physics (:data:`cavityplan.simulate.families.FAMILIES`).
 
     Returns
     -------
@@ -519,7 +552,15 @@ def simulate_dataset(
             raise ValueError("models: empty list; give at least one model name")
         if len(set(names)) != len(names):
             raise ValueError(f"models: duplicate model names in {names}")
-    s = settings if settings is not None else (QUICK_SETTINGS if quick else ScanSettings())
+    fam = get_family(family)
+    if surface != "plane" and (fam.plane_tilt_deg is not None or fam.curvature_radius_mm is not None):
+        raise ValueError(f"surface: family {fam.name!r} draws its own pre-surface; pass surface='plane', got {surface!r}")
+    if settings is not None:
+        s = settings
+    else:
+        from .families import family_settings
+
+        s = family_settings(fam, QUICK_SETTINGS if quick else ScanSettings())
     if not isinstance(s, ScanSettings):
         raise TypeError(f"settings: expected a ScanSettings, got {type(s).__name__}")
     s.validate()
@@ -529,7 +570,7 @@ def simulate_dataset(
         raise ValueError(f"workers: expected a positive integer, got {workers!r}")
     out = Path(out)
     _prepare_output(out, overwrite)
-    tasks = [(str(out), name, i, seed, surface, s) for name in names for i in range(1, CAVITIES_PER_MODEL + 1)]
+    tasks = [(str(out), name, i, seed, surface, s, fam.name) for name in names for i in range(1, CAVITIES_PER_MODEL + 1)]
     from tqdm import tqdm
 
     bar = tqdm(total=len(tasks), desc="simulating cavities", unit="cavity", disable=not progress)
@@ -561,12 +602,12 @@ def simulate_dataset(
     for name in names:
         m = MODELS[name]
         for i in range(1, CAVITIES_PER_MODEL + 1):
-            cavities.append({"path": f"{name}/cavity-{i}", "model": name, "tissue": m.tissue.name, "energy_J": m.energy_J, "index": i})
+            cavities.append({"path": f"{name}/cavity-{i}", "model": name, "tissue": m.tissue.name, "energy_J": m.energy_J * fam.energy_scale, "index": i})
     manifest = {
         "format": "cavity-dataset",
         "version": 1,
         "cavities": cavities,
-        "generator": {"name": "cavityplan.simulate", "seed": seed, "surface": surface, "quick": bool(quick)},
+        "generator": {"name": "cavityplan.simulate", "seed": seed, "surface": surface, "quick": bool(quick), "family": fam.name},
     }
     (out / "dataset.json").write_text(json.dumps(manifest, indent=2) + "\n")
     if preview:

@@ -351,6 +351,7 @@ def ablation_depth(
     xs: np.ndarray,
     ys: np.ndarray,
     laser: Laser = LASER,
+    law: str = "blowoff",
 ) -> tuple[np.ndarray, dict]:
     """Depth of cut along v of every pre-surface point above the grid (xs, ys).
 
@@ -364,6 +365,10 @@ def ablation_depth(
         Unit incident vector, v_z < 0.
     xs, ys : ndarray, shape (nx,), (ny,)
         Regular grid (common step) of the depth map, mm.
+    law : {"blowoff", "steady"}
+        Depth law where F > F_th: ``l_eff ln(F / F_th)`` (blow-off, the default) or
+        ``l_eff (F / F_th - 1) = (F - F_th) / (g h_w)`` (steady-state ablation; see
+        :mod:`cavityplan.simulate.families`).
 
     Returns
     -------
@@ -393,7 +398,12 @@ def ablation_depth(
     # Threshold: smooth inhomogeneity over ~0.3 mm.
     fth = shot.threshold_J_per_mm2 * (1.0 + tissue.threshold_rms * smooth_field(rng, X.shape, 0.3 / step))
     ratio = np.maximum(fluence, 1e-300) / fth
-    d = np.where(ratio > 1.0, shot.effective_length_mm * np.log(np.maximum(ratio, 1.0)), 0.0)
+    if law == "blowoff":
+        d = np.where(ratio > 1.0, shot.effective_length_mm * np.log(np.maximum(ratio, 1.0)), 0.0)
+    elif law == "steady":
+        d = np.where(ratio > 1.0, shot.effective_length_mm * (ratio - 1.0), 0.0)
+    else:
+        raise ValueError(f"law: expected 'blowoff' or 'steady', got {law!r}")
     dmax_smooth = float(d.max())
     if dmax_smooth <= 0.0:
         raise ValueError(

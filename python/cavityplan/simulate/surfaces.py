@@ -163,14 +163,15 @@ def bilinear_padded(pad: np.ndarray, x0: float, y0: float, dx: float, dy: float,
     return np.where(inside, v, 0.0)
 
 
-def tilted_plane(rng: np.random.Generator, max_tilt_deg: float = 2.5, z0: float = 0.0) -> PlaneSurface:
-    """A plane through (0, 0, z0) tilted by up to ``max_tilt_deg`` in a random direction.
+def tilted_plane(rng: np.random.Generator, max_tilt_deg: float = 2.5, z0: float = 0.0, min_tilt_deg: float = 0.3, azimuth: float | None = None) -> PlaneSurface:
+    """A plane through (0, 0, z0) tilted by ``min_tilt_deg``..``max_tilt_deg`` in a random direction.
 
     Cast agarose settles level to within a degree or two; the phantom holder on the
     stage adds a small tilt (the paper estimates a local normal per cavity).
+    ``azimuth`` (rad) fixes the tilt direction instead of drawing it.
     """
-    tilt = math.radians(rng.uniform(0.3, max_tilt_deg))
-    az = rng.uniform(0.0, 2 * math.pi)
+    tilt = math.radians(rng.uniform(min_tilt_deg, max_tilt_deg))
+    az = rng.uniform(0.0, 2 * math.pi) if azimuth is None else float(azimuth)
     n = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
     return PlaneSurface(np.array([0.0, 0.0, z0]), n)
 
@@ -178,7 +179,7 @@ def tilted_plane(rng: np.random.Generator, max_tilt_deg: float = 2.5, z0: float 
 CURVED_KINDS = ("dome", "bowl", "cylinder", "wave")
 
 
-def curved_surface(rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray, kind: str | None = None) -> HeightMapSurface:
+def curved_surface(rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray, kind: str | None = None, radii: dict | None = None) -> HeightMapSurface:
     """A smooth curved surface (the paper's future work) sampled on the scan's image grid.
 
     ``kind`` (random when None): ``dome`` (sphere, R 10-20 mm, convex), ``bowl``
@@ -186,7 +187,15 @@ def curved_surface(rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray, kin
     (sinusoid, amplitude 20-50 um, wavelength 2.5-4 mm); apex / axis within 0.6 mm of
     the origin; each plus a tilt of up to 2 degrees. z = 0 at the origin (where the
     cavity is aimed). Relief over a 3.2 mm field stays under ~0.3 mm (the OCT window).
+    ``radii`` ({"dome": (lo, hi), "bowl": ..., "cylinder": ...}, mm) replaces those radius
+    ranges and draws the kind among its keys only (strongly curved families).
     """
+    if radii is not None:
+        kinds = tuple(k for k in CURVED_KINDS if k in radii)
+        if not kinds or set(radii) - set(kinds):
+            raise ValueError(f"radii: expected keys among dome/bowl/cylinder, got {sorted(radii)}")
+        if kind is None:
+            kind = kinds[int(rng.integers(len(kinds)))]
     if kind is None:
         kind = CURVED_KINDS[int(rng.integers(len(CURVED_KINDS)))]
     if kind not in CURVED_KINDS:
@@ -195,14 +204,16 @@ def curved_surface(rng: np.random.Generator, xs: np.ndarray, ys: np.ndarray, kin
     ax, ay = rng.uniform(-0.6, 0.6, 2)
     desc: dict = {"shape": kind}
     if kind in ("dome", "bowl"):
-        R = rng.uniform(10.0, 20.0) if kind == "dome" else rng.uniform(12.0, 25.0)
+        lo, hi = (radii or {}).get(kind, (10.0, 20.0) if kind == "dome" else (12.0, 25.0))
+        R = rng.uniform(lo, hi)
         sign = 1.0 if kind == "dome" else -1.0
         r2 = (X - ax) ** 2 + (Y - ay) ** 2
         Z = sign * (np.sqrt(R * R - r2) - R)
         Z -= sign * (math.sqrt(R * R - ax * ax - ay * ay) - R)
         desc.update(radius_mm=float(R), apex_mm=[float(ax), float(ay)])
     elif kind == "cylinder":
-        R = rng.uniform(8.0, 16.0)
+        lo, hi = (radii or {}).get(kind, (8.0, 16.0))
+        R = rng.uniform(lo, hi)
         phi = rng.uniform(0.0, math.pi)
         u = -(X - ax) * math.sin(phi) + (Y - ay) * math.cos(phi)
         u0 = -(0 - ax) * math.sin(phi) + (0 - ay) * math.cos(phi)

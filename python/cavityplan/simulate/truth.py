@@ -89,8 +89,9 @@ class Truth:
         pre-surface point above (x, y) was cut (d > 0) the surface is the first root t* of
         d(p(t)) = t (found by marching in 8 um steps and bisecting); this is the exact
         inverse of q = p + d v_c and, under an overhanging wall of an oblique cavity, it
-        is the lip, not the hidden floor. On the rim (d <= 0) the raised point q = p + d v_c
-        above (x, y) is found by fixed-point iteration.
+        is the lip, not the hidden floor. On the rim (d <= 0) the column is walked down
+        from above the highest rim (2 um steps, then bisection) to the first raised
+        material (the highest root where a steep berm folds under an oblique beam).
 
         Parameters
         ----------
@@ -109,17 +110,39 @@ class Truth:
         v = self.incident_vector
         d0 = self.depth_at(x, y)
         t = np.minimum(d0, 0.0)
-        # Rim / outside: fixed point t = min(d(p(t)), 0) (a contraction: rim slopes x |v_xy| < 1).
         out = d0 <= 0
-        if np.any(out):
-            xo, yo, to = x[out], y[out], t[out]
-            for _ in range(30):
-                tn = np.minimum(self.depth_at(xo - to * v[0], yo - to * v[1]), 0.0)
-                if np.max(np.abs(tn - to)) < tol:
-                    to = tn
+        rim_h = -float(min(self.depth_map.min(), 0.0))
+        if np.any(out) and rim_h > 0:
+            # Raised material is the union of the segments p + t v_c, d(p) <= t <= 0. Walking down
+            # the column from above the highest rim (t = -rim_h - 1e-3), the first t with
+            # g(t) = min(d(p(t)), 0) - t <= 0 is the first tissue met: march in 2 um steps, then
+            # bisect. (A fixed-point iteration t = min(d(p(t)), 0) is not a contraction where a
+            # steep berm folds over under an oblique beam, and then picked a lower root.)
+            xo, yo = x[out], y[out]
+            h = 0.002
+            t_top = -rim_h - 1e-3
+            lo = np.full(xo.size, t_top)
+            hi = np.zeros(xo.size)
+            open_ = np.ones(xo.size, dtype=bool)
+            nk = int(math.ceil(-t_top / h))
+            for k in range(1, nk + 1):
+                tk = min(t_top + k * h, 0.0)
+                idx = np.nonzero(open_)[0]
+                if idx.size == 0:
                     break
-                to = tn
-            t[out] = to
+                g = np.minimum(self.depth_at(xo[idx] - tk * v[0], yo[idx] - tk * v[1]), 0.0) - tk
+                done = g <= 0
+                hi[idx[done]] = tk
+                lo[idx[~done]] = tk
+                open_[idx[done]] = False
+            for _ in range(int(math.ceil(math.log2(h / tol))) + 1):
+                mid = 0.5 * (lo + hi)
+                g = np.minimum(self.depth_at(xo - mid * v[0], yo - mid * v[1]), 0.0) - mid
+                pos = g > 0
+                lo = np.where(pos, mid, lo)
+                hi = np.where(pos, hi, mid)
+            # A bracket that closed on t = 0 (undisturbed surface) is exactly 0.
+            t[out] = np.where((hi == 0.0) & (lo > -2 * tol), 0.0, 0.5 * (lo + hi))
         cut = ~out
         if np.any(cut):
             xc, yc = x[cut], y[cut]

@@ -1,0 +1,224 @@
+"""Simulator families (other ablation/phantom physics): each one's physics, its answer key, bad input."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from cavityplan.simulate import FAMILIES, QUICK_SETTINGS, PlaneSurface, family_settings, simulate_cavity, simulate_dataset
+from cavityplan.simulate import physics as ph
+from cavityplan.simulate.families import Family, get_family
+from cavityplan.simulate.physics import beam_frame
+
+# Physics only needs the depth map: sparse B-scans keep these tests fast.
+SPARSE = replace(QUICK_SETTINGS, bscan_spacing_mm=0.4)
+CASES = [("agar-1.5-mid", 1), ("agar-0.5-high", 3), ("agar-2.5-low", 6)]
+
+
+def _truths(family):
+    s = family_settings(family, SPARSE)
+    return [simulate_cavity(m, i, settings=s, family=family).truth for m, i in CASES]
+
+
+def _shape(t):
+    """Signature of a crater: max depth, share of the cut deeper than 80 % of it, fill factor
+    (volume / (max depth x cut area)), rim height / depth, footprint axis ratio across the beam."""
+    d = t.depth_map
+    cut = d > 0
+    mx = float(d.max())
+    p = t.pre_points()[cut.ravel()] - t.center
+    e1, e2 = beam_frame(t.incident_vector)
+    ev = np.linalg.eigvalsh(np.cov(np.column_stack([p @ e1, p @ e2]).T))
+    return {
+        "depth": mx,
+        "flat": float(np.mean(d[cut] > 0.8 * mx)),
+        "fill": float(d[cut].sum() / (mx * cut.sum())),
+        "rim": float(-d.min() / mx),
+        "axis": math.sqrt(ev[1] / ev[0]),
+    }
+
+
+@pytest.fixture(scope="module")
+def shapes():
+    return {f: [_shape(t) for t in _truths(f)] for f in ("default", "tophat", "steady", "berm", "elliptic", "shallow", "deep")}
+
+
+def test_names_and_bad_input():
+    assert list(FAMILIES)[0] == "default" and len(FAMILIES) == 10
+    assert all(f.why for f in FAMILIES.values())
+    with pytest.raises(ValueError, match="family: unknown family 'laser-x'; known families are default, tophat"):
+        simulate_cavity("agar-1.5-mid", 1, settings=SPARSE, family="laser-x")
+    with pytest.raises(ValueError, match="surface: family 'tilted' draws its own pre-surface"):
+        simulate_cavity("agar-1.5-mid", 1, settings=SPARSE, family="tilted", surface="curved")
+    with pytest.raises(ValueError, match="law must be 'blowoff' or 'steady'"):
+        Family("x", "why", law="linear")
+    with pytest.raises(ValueError, match="energy_scale must be > 0"):
+        Family("x", "why", energy_scale=0.0)
+    assert get_family(FAMILIES["berm"]) is FAMILIES["berm"]
+    # The default settings are returned as they are; the others are widened / deepened.
+    assert family_settings("default", SPARSE) is SPARSE
+    assert family_settings("tilted", SPARSE).field_mm == 4.0 and family_settings("tilted", SPARSE).rows > SPARSE.rows
+
+
+def test_families_share_the_random_streams():
+    """Paired comparison: the same galvo target, centre (x, y) and artefacts in every family."""
+    ref = simulate_cavity("agar-1.5-mid", 4, settings=SPARSE)
+    for f in FAMILIES:
+        t = simulate_cavity("agar-1.5-mid", 4, settings=family_settings(f, SPARSE), family=f)
+        np.testing.assert_array_equal(t.truth.incident_vector, ref.truth.incident_vector)
+        np.testing.assert_array_equal(t.truth.center[:2], ref.truth.center[:2])
+        assert t.truth.simulation["artifacts"]["reference_line_row"] == ref.truth.simulation["artifacts"]["reference_line_row"]
+        assert t.truth.simulation["family"]["name"] == f and t.scan_meta["labels"]["family"] == f
+
+
+def test_steady_state_law_closed_form_gaussian():
+    """Gaussian beam, no blur, roughness or rim: d = l (F / F_th - 1) where F > F_th."""
+    tissue = replace(ph.TISSUES["agar-1.5%"], lateral_spread=0.0, threshold_rms=0.0, roughness_rms=0.0, rim_fraction=0.0)
+    t = 5.6
+    beam = ph.ShotBeam(0.5, 2.0, 0.0, 0.0, 0.0, 1.0, np.zeros(2))
+    shot = ph.Shot(56.0, 56.0, t, tissue.effective_length(t), tissue.threshold_fluence(t), beam, 0.0)
+    laser = replace(ph.LASER, coupling=0.03)
+    g = np.arange(-1.6, 1.6001, 0.01)
+    plane = PlaneSurface([0, 0, 0], [0, 0, 1.0])
+    d, _ = ph.ablation_depth(np.random.default_rng(0), tissue, shot, plane, np.zeros(3), np.array([0, 0, -1.0]), g, g, laser=laser, law="steady")
+    X, Y = np.meshgrid(g, g)
+    f = 0.03 * 56.0 * ph.fresnel_transmission(1.0) * 2 / (math.pi * 0.25) * np.exp(-2 * (X**2 + Y**2) / 0.25)
+    ratio = f / shot.threshold_J_per_mm2
+    ref = np.where(ratio > 1, shot.effective_length_mm * (ratio - 1), 0.0)
+    np.testing.assert_allclose(d, ref, atol=2e-3)
+    with pytest.raises(ValueError, match="law: expected 'blowoff' or 'steady'"):
+        ph.ablation_depth(np.random.default_rng(0), tissue, shot, plane, np.zeros(3), np.array([0, 0, -1.0]), g, g, law="x")
+
+
+def test_crater_shapes_differ_as_documented(shapes):
+    """Figures of CASES (measured 01:50 UTC): default flat 0.17-0.22, fill 0.48-0.50, rim <= 0.07,
+    axis 1.03-1.09; tophat flat up to 0.42, fill 0.50-0.65; steady fill 0.37-0.41; berm rim
+    0.09-0.13; elliptic axis 1.13-1.36; shallow 0.14-0.42 mm deep; deep 0.58-1.27 mm."""
+
+    def rng_(f, k):
+        v = [s[k] for s in shapes[f]]
+        return min(v), max(v)
+
+    # Flat-top: flatter floor, fuller crater than the default, case by case.
+    for a, b in zip(shapes["tophat"], shapes["default"]):
+        assert a["fill"] > b["fill"] and a["flat"] >= b["flat"]
+    assert rng_("tophat", "fill")[1] > 0.6
+    # Steady state: a Gaussian-shaped (pointed, long-tailed) crater, emptier than the log law's.
+    assert rng_("steady", "fill")[1] < rng_("default", "fill")[0] - 0.05
+    # Berm: a rim of about 8 % of the depth (x 0.65-1.35 random texture), above the default's.
+    assert rng_("berm", "rim")[0] > 0.08 and rng_("berm", "rim")[0] > rng_("default", "rim")[1]
+    # Astigmatic spot: elongated footprint across the beam.
+    assert rng_("elliptic", "axis")[0] > rng_("default", "axis")[1]
+    for a, b in zip(shapes["elliptic"], shapes["default"]):
+        assert a["axis"] > b["axis"] + 0.05  # measured: +0.078 at least
+    # Energy: shallow / deep craters, case by case against the default.
+    for lo, mid, hi in zip(shapes["shallow"], shapes["default"], shapes["deep"]):
+        assert lo["depth"] < 0.5 * mid["depth"] and hi["depth"] > 1.3 * mid["depth"]
+    assert rng_("shallow", "depth")[0] > 0.08
+
+
+def test_tilted_and_curved_surfaces_are_as_documented():
+    for t in _truths("tilted"):
+        n = t.pre_surface.normal
+        tilt = math.degrees(math.acos(n[2]))
+        inc = math.degrees(math.acos(-float(t.incident_vector @ n)))
+        assert 20.0 <= tilt <= 40.0 and inc <= 50.0
+    for t in _truths("curved"):
+        desc = t.pre_surface.description
+        lo, hi = FAMILIES["curved"].curvature_radius_mm[desc["shape"]]
+        assert lo <= desc["radius_mm"] <= hi
+        # The cavity is aimed at the surface: its centre lies on it.
+        assert t.center[2] == pytest.approx(float(t.pre_surface.z(t.center[0], t.center[1])), abs=1e-12)
+
+
+def test_tissue_family_attenuates_the_oct_signal_faster():
+    """Paired scans (same speckle and noise streams): the bulk 0.15-0.35 mm below the surface is
+    darker in the 12 /mm tissue than in the 4.8 /mm phantom, by about 2 (12 - 4.8) x 0.2 mm x 4.34 dB."""
+    out = {}
+    for f in ("default", "tissue"):
+        sim = simulate_cavity("agar-2.5-low", 2, settings=SPARSE, family=f)
+        vol = sim.volume().astype(float)
+        meta = sim.scan_meta
+        dz = meta["axial_spacing_mm"]
+        n = meta["refractive_index"]
+        x = meta["origin_mm"][0] + meta["lateral_spacing_mm"] * np.arange(vol.shape[2])
+        y = meta["origin_mm"][1] + meta["bscan_spacing_mm"] * np.arange(vol.shape[0])
+        X, Y = np.meshgrid(x, y)
+        r0 = (meta["origin_mm"][2] - sim.truth.post_surface_z(X, Y)) / dz
+        vals = []
+        for j in range(vol.shape[0]):
+            for c in range(0, vol.shape[2], 4):
+                a = int(r0[j, c] + 0.15 * n / dz)
+                b = int(r0[j, c] + 0.35 * n / dz)
+                if b < vol.shape[1]:
+                    vals.append(vol[j, a:b, c].mean())
+        out[f] = np.mean(vals) * 55.0 / 65535.0  # display units -> dB
+    drop = 2 * (12.0 - 4.8) * 0.2 * 10 / math.log(10)
+    assert out["default"] - out["tissue"] == pytest.approx(drop, rel=0.35)
+
+
+def test_berm_post_surface_is_the_first_interface():
+    """Brute force down a column: the first raised material over a folding berm (oblique beam)."""
+    t = simulate_cavity("agar-0.5-high", 1, settings=family_settings("berm", SPARSE), family="berm").truth
+    v = t.incident_vector
+    rng = np.random.default_rng(0)
+    r = rng.uniform(0.9, 1.4, 300)
+    a = rng.uniform(0, 2 * math.pi, 300)
+    x, y = t.center[0] + r * np.cos(a), t.center[1] + r * np.sin(a)
+    z = t.post_surface_z(x, y)
+    ts = np.linspace(-0.2, 0.0, 4001)
+    err = []
+    for xx, yy, zz in zip(x, y, z):
+        if t.depth_at(xx, yy) > 0:
+            continue
+        g = np.minimum(t.depth_at(xx - ts * v[0], yy - ts * v[1]), 0.0) - ts
+        k = int(np.argmax(g <= 0))
+        ref = float(t.pre_surface.z(xx - ts[k] * v[0], yy - ts[k] * v[1])) + ts[k] * v[2]
+        err.append(abs(ref - zz))
+    assert len(err) > 100
+    # 5e-5 mm grid of the brute force; the old fixed-point iteration was off by up to 0.02 mm here.
+    assert max(err) < 1e-4
+
+
+def test_families_fit_their_scan_window(tmp_path):
+    """Every family's cavities fit the (widened) quick scans of both quick models."""
+    for f in FAMILIES:
+        if f == "default":
+            continue
+        s = family_settings(f, SPARSE)
+        for m in ("agar-0.5-high", "agar-2.5-low"):
+            for i in (1, 6):
+                sim = simulate_cavity(m, i, settings=s, family=f)
+                lo, hi = sim.info["surface_rows_range"]
+                assert 0 < lo and hi < s.rows
+
+
+def test_dataset_records_the_family(tmp_path):
+    import json
+
+    out = simulate_dataset(tmp_path / "ds", models=["agar-2.5-low"], quick=True, family="shallow", progress=False, workers=1)
+    man = json.loads((out / "dataset.json").read_text())
+    assert man["generator"]["family"] == "shallow"
+    assert man["cavities"][0]["energy_J"] == pytest.approx(0.2 * 25.0)
+    truth = json.loads((out / "agar-2.5-low" / "cavity-1" / "truth.json").read_text())
+    assert truth["simulation"]["family"]["energy_scale"] == 0.2
+
+
+def test_family_table_runs_and_scores_the_default_family(tmp_path):
+    """The per-family runner on one default-physics model (6 cavities, ~2 s). Measured 01:46 UTC on
+    agar-2.5-low: ROI IoU 0.87-0.89, centre error <= 0.028 mm, normal error 0.002 deg, plane gap
+    0.002 mm, dice vs measured 0.91-0.92 and vs truth 0.89-0.91; bounds leave ~2x the spread."""
+    from cavityplan.experiments.families import family_markdown, run_family
+
+    r = run_family("default", tmp_path, models=["agar-2.5-low"])
+    s = r["summary"]
+    assert s["cavities"] == 6 and s["failures"] == 0 and s["skipped_models"] == 0 and s["test_cavities_scored"] == 3
+    assert s["roi_iou_min"] > 0.84
+    assert s["center_err_mm_max"] < 0.05
+    assert s["normal_err_deg_max"] < 0.05 and s["plane_offset_mm_max_abs"] < 0.005
+    assert s["rmse_mm"] < 0.025 and s["rmse_truth_mm"] < 0.035
+    assert s["dice_min"] > 0.89 and s["dice_truth_min"] > 0.86
+    assert not (tmp_path / "default").exists()  # the simulated set is removed unless keep
+    md = family_markdown([r])
+    assert md.splitlines()[2].startswith("| default | 0.37-0.39 | 0/6 |")
