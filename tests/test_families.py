@@ -6,7 +6,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cavityplan.simulate import FAMILIES, QUICK_SETTINGS, PlaneSurface, family_settings, simulate_cavity, simulate_dataset
+from cavityplan.simulate import (
+    FAMILIES,
+    QUICK_SETTINGS,
+    PlaneSurface,
+    family_settings,
+    simulate_cavity,
+    simulate_dataset,
+)
 from cavityplan.simulate import physics as ph
 from cavityplan.simulate.families import Family, get_family
 from cavityplan.simulate.physics import beam_frame
