@@ -584,7 +584,9 @@ def simulate_dataset(
         else:
             import multiprocessing as mp
 
-            ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
+            # forkserver: a worker forked from this process inherits OpenCV's thread pool mid-use
+            # (after any parallel cv2 call here) and can deadlock in its cv2.setNumThreads(1).
+            ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else mp.get_context()
             with ctx.Pool(min(workers, len(tasks))) as pool:
                 for info in pool.imap_unordered(_task, tasks):
                     results[(info["model"], info["index"])] = info
