@@ -180,7 +180,7 @@ def test_process_cavity_bad_input():
     line = np.column_stack([np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)])
     with pytest.raises(ValueError, match="surround_points: points are \\(nearly\\) collinear"):
         process_cavity(pts, line, v)
-    with pytest.raises(ValueError, match="surface: expected 'plane' or 'quadric'"):
+    with pytest.raises(ValueError, match="surface: expected 'plane', 'quadric' or 'auto'"):
         process_cavity(pts, surround, v, surface="sphere")
 
 

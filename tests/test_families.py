@@ -212,20 +212,43 @@ def test_dataset_records_the_family(tmp_path):
     assert truth["simulation"]["family"]["energy_scale"] == 0.2
 
 
-def test_family_table_runs_and_scores_the_default_family(tmp_path):
-    """The per-family runner on one default-physics model (6 cavities, ~2 s). Measured 01:46 UTC on
-    agar-2.5-low: ROI IoU 0.87-0.89, centre error <= 0.028 mm, normal error 0.002 deg, plane gap
-    0.002 mm, dice vs measured 0.91-0.92 and vs truth 0.89-0.91; bounds leave ~2x the spread."""
+# Per-family truth-vs-pipeline bounds. Measured at 02:00 UTC (seed 0, quick scans, model agar-2.5-low,
+# `python -m cavityplan.experiments.families --models agar-2.5-low`), in the order
+# (ROI IoU min, centre error max mm, normal error max deg, plane gap max mm, RMSE vs truth mm,
+#  dice vs measured min, dice vs truth min):
+MEASURED = {
+    "default": (0.870, 0.028, 0.002, 0.0022, 0.0245, 0.927, 0.891),
+    "tophat": (0.898, 0.076, 0.002, 0.0022, 0.0232, 0.927, 0.909),
+    "steady": (0.802, 0.028, 0.002, 0.0022, 0.0218, 0.877, 0.787),
+    "berm": (0.873, 0.020, 0.001, 0.0021, 0.0279, 0.944, 0.886),
+    "elliptic": (0.863, 0.013, 0.001, 0.0022, 0.0420, 0.848, 0.829),
+    "tilted": (0.865, 0.046, 0.298, 0.0257, 0.0208, 0.902, 0.898),
+    "curved": (0.766, 0.021, 0.539, 0.0065, 0.0211, 0.921, 0.906),
+    "shallow": (0.808, 0.031, 0.002, 0.0022, 0.0100, 0.898, 0.867),
+    "deep": (0.902, 0.026, 0.001, 0.0022, 0.0389, 0.944, 0.904),
+    "tissue": (0.865, 0.029, 0.002, 0.0020, 0.0235, 0.923, 0.890),
+}
+
+
+@pytest.mark.parametrize("family", [pytest.param(f, marks=pytest.mark.slow) if f == "tilted" else f for f in MEASURED])
+def test_pipeline_against_the_truth_per_family(family, tmp_path):
+    """The whole pipeline (OCT reconstruction, automatic local surface, top-15 % centre, signed ROI
+    tuples, H = 1 fit, Table I) on one model of each family, scored against the answer key.
+    Bounds: the measured figure (MEASURED) with a margin of 3 points of IoU, 2 points of dice,
+    1.5x the centre error, 2x the normal error (at least 0.01 deg), +3 um of plane gap and 1.25x
+    the RMSE: room for numerical noise across machines, not for a stage that breaks (the
+    failures these fixes removed cost 5-90 points: curved 9/12 cavities lost, berm -3 dice)."""
     from cavityplan.experiments.families import family_markdown, run_family
 
-    r = run_family("default", tmp_path, models=["agar-2.5-low"])
-    s = r["summary"]
+    roi, centre, normal, gap, rmse, dice, dice_t = MEASURED[family]
+    run = run_family(family, tmp_path, models=["agar-2.5-low"])
+    s = run["summary"]
+    assert not (tmp_path / family).exists()  # the simulated set is removed unless keep=True
+    assert family_markdown([run]).splitlines()[2].startswith(f"| {family} | ")
     assert s["cavities"] == 6 and s["failures"] == 0 and s["skipped_models"] == 0 and s["test_cavities_scored"] == 3
-    assert s["roi_iou_min"] > 0.84
-    assert s["center_err_mm_max"] < 0.05
-    assert s["normal_err_deg_max"] < 0.05 and s["plane_offset_mm_max_abs"] < 0.005
-    assert s["rmse_mm"] < 0.025 and s["rmse_truth_mm"] < 0.035
-    assert s["dice_min"] > 0.89 and s["dice_truth_min"] > 0.86
-    assert not (tmp_path / "default").exists()  # the simulated set is removed unless keep
-    md = family_markdown([r])
-    assert md.splitlines()[2].startswith("| default | 0.37-0.39 | 0/6 |")
+    assert s["roi_iou_min"] > roi - 0.03
+    assert s["center_err_mm_max"] < 1.5 * centre
+    assert s["normal_err_deg_max"] < max(2 * normal, 0.01)
+    assert s["plane_offset_mm_max_abs"] < gap + 0.003
+    assert s["rmse_truth_mm"] < 1.25 * rmse
+    assert s["dice_min"] > dice - 0.02 and s["dice_truth_min"] > dice_t - 0.02

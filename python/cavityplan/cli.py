@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--overwrite", action="store_true", help="replace the outputs of a previous reproduce run in DIR")
     rp.add_argument("--seed", type=int, default=0, help="seed of the simulation, sampling, fits and planner protocol")
     rp.add_argument("--method", choices=["robust", "argmax"], default="robust", help="OCT surface detector: robust (default) or argmax (the paper's)")
-    rp.add_argument("--surface", choices=["plane", "quadric"], default="plane", help="local pre-surface for the depths: plane (the spec) or quadric (curved phantoms)")
+    rp.add_argument("--surface", choices=["auto", "plane", "quadric"], default="auto", help="local pre-surface for the depths: auto (default: the spec's plane unless the surround is measurably curved), plane, or quadric")
     rp.add_argument("--robust-fit", action="store_true", help="trimmed refit against failed reconstructions (not the paper's fit)")
     rp.add_argument("--no-table2", action="store_true", help="skip the planner experiment")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -13,7 +13,8 @@ For one reconstructed cavity with a known unit incident vector v_c:
    spec's ``d_k = | [(-v_N).(p_k - p_N) / ((-v_N).(-v_c))] (-v_c) |``; for the
    quadric the ray-surface intersection is a quadratic equation in the length
    and its root nearest to the point is used. As in the spec the absolute value
-   is taken, so noise points slightly above the surface get a small positive depth.
+   is taken for the cavity points (so noise points slightly above the surface get
+   a small positive depth); the surrounding points of step 4 keep their sign.
 3. **Laser centre** by the top-15 % rule: the cavity points are projected along
    v_c onto the laser incident plane (the plane through p_N perpendicular to
    v_c; any plane perpendicular to v_c gives the same result); the mean m of the
@@ -25,7 +26,8 @@ For one reconstructed cavity with a known unit incident vector v_c:
    ablation centre for the planner and for :func:`cavityplan.predict_cavity`.
 4. Optionally (``roi_radius``) the tuples are drawn from every reconstructed point
    within that distance of the beam axis (cavity and undisturbed surroundings),
-   so that the fitted network learns d ~ 0 at the edge of the volumetric ROI.
+   so that the fitted network learns d ~ 0 at the edge of the volumetric ROI; their
+   depths are signed (a raised rim is negative, as in the measured field).
 5. **s per point** from the core forward kinematics
    (:func:`cavityplan.predict_cavity` returns s for any model), and **660
    points** sampled uniformly at random without replacement (seeded per cavity).
@@ -133,6 +135,11 @@ def _plane_frame(normal):
     return np.stack([u, w])
 
 
+#: ``surface="auto"`` keeps the quadric when its departure from the best plane over the
+#: fitted points (RMS) exceeds this many robust noise sigmas of the quadric's residuals.
+CURVATURE_SIGNIFICANCE = 2.0
+
+
 def fit_local_surface(surround_points, *, surface: str = "plane", k: float = 3.0, rounds: int = 10) -> LocalSurface:
     """Robust local surface (plane or plane + quadric height) from points around a cavity.
 
@@ -140,7 +147,14 @@ def fit_local_surface(surround_points, *, surface: str = "plane", k: float = 3.0
     ----------
     surround_points : array_like, shape (M, 3)
         Pre-surface points outside the cavity ROI (mm).
-    surface : {"plane", "quadric"}
+    surface : {"plane", "quadric", "auto"}
+        ``"auto"`` fits the quadric and keeps it only where the surface is measurably
+        curved: the RMS gap between the quadric and the least-squares plane of the
+        quadric's inliers, sqrt((RSS_plane - RSS_quadric) / N), must exceed
+        ``CURVATURE_SIGNIFICANCE`` (2) robust sigmas of the quadric's residuals. On a
+        plane the gap is noise fitted by 3 extra terms, ~sigma sqrt(3 / N) (N in the
+        thousands), so the spec's plane is returned; a curved phantom whose sag over
+        the surround exceeds twice the surface noise gets the quadric.
     k : float
         Points further than k robust sigmas (1.4826 MAD) from the fit are dropped.
     rounds : int
@@ -153,8 +167,13 @@ def fit_local_surface(surround_points, *, surface: str = "plane", k: float = 3.0
         points (6 for a quadric), or (nearly) collinear points.
     """
     pts = as_float_array("surround_points", surround_points, ndim=2, shape=(None, 3))
-    if surface not in ("plane", "quadric"):
-        raise ValueError(f"surface: expected 'plane' or 'quadric', got {surface!r}")
+    if surface not in ("plane", "quadric", "auto"):
+        raise ValueError(f"surface: expected 'plane', 'quadric' or 'auto', got {surface!r}")
+    if surface == "auto":
+        if pts.shape[0] < 6:
+            return fit_local_surface(pts, surface="plane", k=k, rounds=rounds)
+        quad = fit_local_surface(pts, surface="quadric", k=k, rounds=rounds)
+        return quad if quadric_is_significant(pts, quad, k=k) else fit_local_surface(pts, surface="plane", k=k, rounds=rounds)
     need = 3 if surface == "plane" else 6
     if pts.shape[0] < need:
         raise ValueError(f"surround_points: need at least {need} points for a {surface} fit, got {pts.shape[0]}")
@@ -184,6 +203,30 @@ def fit_local_surface(surround_points, *, surface: str = "plane", k: float = 3.0
         mask = new
     rms = float(np.sqrt(np.mean(resid[mask] ** 2)))
     return LocalSurface(point=centre, normal=normal, axes=axes, quadric=coef, n_inliers=int(mask.sum()), rms=rms)
+
+
+def quadric_is_significant(points, quad: LocalSurface, *, k: float = 3.0) -> bool:
+    """Whether a fitted quadric's curvature is measurable above the noise (``surface="auto"``).
+
+    On the quadric's inliers (|residual| <= k robust sigmas) compares the quadric's residual
+    sum of squares with that of the least-squares plane of the same points (nested models:
+    the difference is the squared gap between the two surfaces); see :func:`fit_local_surface`.
+    """
+    rel = np.asarray(points, float) - quad.point
+    u, w, h = rel @ quad.axes[0], rel @ quad.axes[1], rel @ quad.normal
+    one = np.ones_like(u)
+    full = np.column_stack([one, u, w, u * u, u * w, w * w])
+    r = h - full @ quad.quadric
+    med = float(np.median(r))
+    sigma = 1.4826 * float(np.median(np.abs(r - med)))
+    inl = np.abs(r - med) <= max(k * sigma, 1e-12)
+    if inl.sum() < 7:
+        return False
+    rq = h[inl] - full[inl] @ np.linalg.lstsq(full[inl], h[inl], rcond=None)[0]
+    lin = full[inl, :3]
+    rp = h[inl] - lin @ np.linalg.lstsq(lin, h[inl], rcond=None)[0]
+    gap = math.sqrt(max(float(rp @ rp - rq @ rq), 0.0) / inl.sum())
+    return gap > CURVATURE_SIGNIFICANCE * max(sigma, 1e-12)
 
 
 # ------------------------------------------------------------------ formulas
@@ -303,6 +346,7 @@ def process_cavity(
     top_fraction: float = TOP_FRACTION,
     center=None,
     roi_radius: float | None = None,
+    signed: bool = True,
 ) -> ProcessedCavity:
     """Runs spec section 6 on one cavity.
 
@@ -318,8 +362,9 @@ def process_cavity(
         Points sampled uniformly at random without replacement (660 in the paper).
     seed : int or sequence of int
         Seeds the sampling (pass e.g. ``(seed, cavity_index)`` for per-cavity streams).
-    surface : {"plane", "quadric"}
-        Local surface model for the depths (plane = the spec).
+    surface : {"plane", "quadric", "auto"}
+        Local surface model for the depths (plane = the spec; ``"auto"``: the quadric
+        only where the surround is measurably curved, see :func:`fit_local_surface`).
     top_fraction : float
         Share of the deepest points that locate the laser centre.
     center : array_like (3,), optional
@@ -330,6 +375,14 @@ def process_cavity(
         segmented cavity alone: the network then also sees the undisturbed surface
         (d ~ 0) at the edge of the volumetric ROI instead of extrapolating there. The
         centre is still estimated from the cavity points only.
+    signed : bool
+        With ``roi_radius``: keep the sign of the depth of cut of the surrounding points
+        (negative on a raised recast rim or berm, as in the measured field that Table I
+        scores against, where :func:`cavityplan.volume_metrics` counts it as 0). The spec's
+        ``|.|`` (``signed=False``) mirrors a rim below the surface and teaches the network
+        a cut that is not there (measured on the ``berm`` family: +0.02-0.03 mm at
+        s = 0.6-1 mm, 20-27 % over-cut). Cavity points lie below the surface, so for them
+        both are the same; without ``roi_radius`` the spec's ``|.|`` is used.
 
     Raises
     ------
@@ -370,7 +423,8 @@ def process_cavity(
         keep_c, keep_s = s <= roi_radius, s_sur <= roi_radius
         pts = np.concatenate([pts[keep_c], sur[keep_s]])
         s = np.concatenate([s[keep_c], s_sur[keep_s]])
-        depth = np.abs(surf.ray_parameter(pts, v))
+        t_roi = surf.ray_parameter(pts, v)
+        depth = t_roi if signed else np.abs(t_roi)
         if pts.shape[0] < n_samples:
             raise ValueError(f"roi_radius: only {pts.shape[0]} points within {roi_radius} mm of the beam axis; need {n_samples}")
     rng = np.random.default_rng(seed)

@@ -114,7 +114,7 @@ def run_family(
     models=None,
     seed: int = 0,
     quick: bool = True,
-    surface: str = "plane",
+    surface: str = "auto",
     restarts: int = 3,
     keep: bool = False,
 ) -> dict:
@@ -132,9 +132,9 @@ def run_family(
     seed : int
     quick : bool
         Small volumes (the simulator's quick settings, widened as the family needs).
-    surface : {"plane", "quadric"}
-        Local surface of the section-6 processing (``"quadric"`` also fits a quadratic
-        pre-surface in the OCT segmentation), as ``cavityplan reproduce --surface``.
+    surface : {"auto", "plane", "quadric"}
+        Local surface of the section-6 processing and of the OCT segmentation, as
+        ``cavityplan reproduce --surface`` (default ``"auto"``, the pipeline's default).
     restarts : int
         Seeded restarts of the H = 1 fit.
     keep : bool
@@ -163,7 +163,9 @@ def run_family(
     order = sorted({c.model for c in manifest.cavities}, key=lambda m: [c.model for c in manifest.cavities].index(m))
     ds = CavityDataset.empty()
     records = []
-    opts = {"pre_surface": "quadratic"} if surface == "quadric" else {}
+    from .table1 import _PRE_SURFACE
+
+    opts = {"pre_surface": _PRE_SURFACE[surface]}
     for c in manifest.cavities:
         rec = CavityRecord(model=c.model, index=int(c.index), path=Path(c.path))
         try:
@@ -275,7 +277,7 @@ def family_markdown(runs: list[dict]) -> str:
         dep = s["max_depth_mm"]
         lines.append(
             "| " + " | ".join([
-                r["family"] + ("" if r["surface"] == "plane" else f" ({r['surface']})"),
+                r["family"] + ("" if r["surface"] == "auto" else f" ({r['surface']})"),
                 "-" if dep[0] is None else f"{dep[0]:.2f}-{dep[1]:.2f}",
                 f"{s['failures']}/{s['cavities']}" + (f" +{s['skipped_models']} models" if s["skipped_models"] else ""),
                 f"{pct(s['roi_iou_mean'])} / {pct(s['roi_iou_min'])}",
@@ -300,7 +302,7 @@ def main(argv=None) -> int:
     p.add_argument("--models", nargs="+", default=None, help="phantom-energy models (default: the quick set's two)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--full", action="store_true", help="full-resolution scans instead of the quick set's small volumes")
-    p.add_argument("--surface", choices=["plane", "quadric"], default="plane", help="local surface of the processing")
+    p.add_argument("--surface", choices=["auto", "plane", "quadric"], default="auto", help="local surface of the processing (default auto, as reproduce)")
     p.add_argument("--json", metavar="FILE", help="also write every figure to FILE (not overwritten)")
     p.add_argument("--workdir", metavar="DIR", help="simulate into DIR (kept) instead of a temporary folder")
     a = p.parse_args(argv)

@@ -90,7 +90,7 @@ def reproduce(
     figures: bool = True,
     progress: bool = True,
     robust_fit: bool = False,
-    surface: str = "plane",
+    surface: str = "auto",
 ) -> dict:
     """Runs the whole experiment; see the module docstring for what lands in ``out``.
 
@@ -110,10 +110,12 @@ def reproduce(
         Surface detector of the reconstruction.
     table2, figures : bool
         Run the planner experiment / draw the figures.
-    surface : {"plane", "quadric"}
+    surface : {"auto", "plane", "quadric"}
         Local pre-surface for the depths of cut: the spec's plane, or a plane plus a
         quadratic height for curved surfaces (the OCT segmentation then also fits a
-        quadratic pre-surface).
+        quadratic pre-surface); ``"auto"`` (default) takes the quadric only where the
+        surround is measurably curved (:func:`cavityplan.dataset.fit_local_surface`), so
+        planar phantoms get the spec's plane.
     robust_fit : bool
         Fit with the trimmed refit (:func:`cavityplan.fitting.fit_depth_model`, ``robust``)
         instead of the paper's plain Levenberg-Marquardt fit.
@@ -137,8 +139,8 @@ def reproduce(
         # scipy's Delaunay computes one tiny LAPACK solve per triangle (the measured depth
         # fields); threaded OpenBLAS makes that ~50x slower on a busy 2-core machine.
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    if surface not in ("plane", "quadric"):
-        raise ValueError(f"surface: expected 'plane' or 'quadric', got {surface!r}")
+    if surface not in ("auto", "plane", "quadric"):
+        raise ValueError(f"surface: expected 'auto', 'plane' or 'quadric', got {surface!r}")
     out = Path(out)
     if data is not None and not Path(data).exists():
         raise FileNotFoundError(f"{data}: no such dataset folder")
@@ -169,7 +171,7 @@ def reproduce(
     (out / MARKER).write_text(json.dumps(record, indent=2) + "\n")
 
     t = time.perf_counter()
-    opts = {"pre_surface": "quadratic"} if surface == "quadric" else None
+    opts = None
     ds, records = process_dataset(data, seed=seed, method=method, surface=surface, progress=progress, reconstruct_options=opts)
     ds.save_csv(out / "tuples.csv")
     timings["reconstruct_and_process_s"] = time.perf_counter() - t

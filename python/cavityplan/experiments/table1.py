@@ -78,7 +78,7 @@ def process_dataset(
     *,
     seed: int = 0,
     method: str = "robust",
-    surface: str = "plane",
+    surface: str = "auto",
     roi_radius: float | None = ROI_RADIUS,
     progress: bool = True,
     reconstruct_options=None,
@@ -96,8 +96,11 @@ def process_dataset(
         Sampling seed; cavity (model m, index i) samples with the stream (seed, m's position, i).
     method : str
         Surface detector passed to :func:`cavityplan.oct.reconstruct`.
-    surface : {"plane", "quadric"}
-        Local surface for the depths (:func:`cavityplan.dataset.process_cavity`).
+    surface : {"auto", "plane", "quadric"}
+        Local surface for the depths (:func:`cavityplan.dataset.process_cavity`); the OCT
+        segmentation's pre-surface follows it (``"auto"`` / ``"plane"`` / ``"quadratic"``)
+        unless ``reconstruct_options`` names one. ``"auto"`` (default) is the spec's plane
+        except where the surround is measurably curved.
     roi_radius : float or None
         Tuples from every point within this distance of the beam axis (default: the
         1 mm volumetric ROI); None = the segmented cavity points only.
@@ -111,6 +114,10 @@ def process_dataset(
 
     from ..oct import read_dataset, read_scan, reconstruct
 
+    if surface not in _PRE_SURFACE:
+        raise ValueError(f"surface: expected 'auto', 'plane' or 'quadric', got {surface!r}")
+    opts = dict(reconstruct_options or {})
+    opts.setdefault("pre_surface", _PRE_SURFACE[surface])
     manifest = read_dataset(data)
     models = sorted({c.model for c in manifest.cavities}, key=lambda m: [c.model for c in manifest.cavities].index(m))
     ds = CavityDataset.empty()
@@ -124,7 +131,7 @@ def process_dataset(
             if v is None:
                 raise ValueError(f"{c.path}/scan.json: laser.incident_vector is missing; the fit needs the known beam direction")
             rec.incident_vector = np.asarray(v, float)
-            r = reconstruct(scan, method, **(reconstruct_options or {}))
+            r = reconstruct(scan, method, **opts)
             rec.points = r.points
             rec.extra["reconstruction"] = {k: v for k, v in r.summary().items() if k in ("cavity_cells", "cavity_max_depth_mm", "detected_fraction")}
             rec.processed = process_cavity(
@@ -138,6 +145,10 @@ def process_dataset(
         rec.seconds = time.perf_counter() - t0
         records.append(rec)
     return ds, records
+
+
+#: OCT segmentation pre-surface for each local-surface choice of the tuples.
+_PRE_SURFACE = {"auto": "auto", "plane": "plane", "quadric": "quadratic"}
 
 
 def regression_errors(model: DepthModel, s, d) -> dict:

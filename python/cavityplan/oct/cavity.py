@@ -109,7 +109,12 @@ def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = Non
     ----------
     points : array_like, shape (N, 3)
         World points (mm); N >= 3 (plane) or 6 (quadratic).
-    kind : {"plane", "quadratic"}
+    kind : {"plane", "quadratic", "auto"}
+        ``"auto"``: the quadratic fit, kept only if its departure from the least-squares
+        plane of its inliers (RMS, sqrt((RSS_plane - RSS_quadratic) / N)) exceeds
+        :data:`cavityplan.dataset.CURVATURE_SIGNIFICANCE` (2) robust sigmas of its
+        residuals; else the plane fit. A strongly curved sample fitted by a plane leaves
+        the whole field edge "below" the plane, and the cavity is lost.
     below_mm : float, optional
         Points deeper than this below the current fit are excluded as cavity; default
         ``k`` robust sigmas.
@@ -131,8 +136,14 @@ def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = Non
         raise ValueError(f"points: expected (N, 3), got {p.shape}")
     if not np.all(np.isfinite(p)):
         raise ValueError("points: contains non-finite values")
-    if kind not in ("plane", "quadratic"):
-        raise ValueError(f"kind: expected 'plane' or 'quadratic', got {kind!r}")
+    if kind not in ("plane", "quadratic", "auto"):
+        raise ValueError(f"kind: expected 'plane', 'quadratic' or 'auto', got {kind!r}")
+    if kind == "auto":
+        if p.shape[0] >= 6:
+            quad = fit_pre_surface(p, "quadratic", below_mm=below_mm, k=k, max_iter=max_iter)
+            if _curvature_is_significant(p, quad, k):
+                return quad
+        return fit_pre_surface(p, "plane", below_mm=below_mm, k=k, max_iter=max_iter)
     need = 3 if kind == "plane" else 6
     if p.shape[0] < need:
         raise ValueError(f"points: a {kind} fit needs at least {need} points, got {p.shape[0]}")
@@ -163,6 +174,22 @@ def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = Non
     coef = np.linalg.lstsq(_design(kind, inl_x, inl_y, cx, cy), z[inl], rcond=None)[0]
     cls = PlaneSurface if kind == "plane" else QuadraticSurface
     return cls(coef=coef, x0=cx, y0=cy, sigma=sigma, n_inliers=int(inl.sum()))
+
+
+def _curvature_is_significant(p: np.ndarray, quad: QuadraticSurface, k: float) -> bool:
+    """Nested-model test of ``kind="auto"`` on the quadratic's inliers (|residual| <= k sigma)."""
+    from ..dataset import CURVATURE_SIGNIFICANCE
+
+    r = p[:, 2] - quad.z(p[:, 0], p[:, 1])
+    inl = np.abs(r) <= k * quad.sigma
+    if inl.sum() < 7:
+        return False
+    a = _design("quadratic", p[inl, 0], p[inl, 1], quad.x0, quad.y0)
+    z = p[inl, 2]
+    rq = z - a @ np.linalg.lstsq(a, z, rcond=None)[0]
+    rp = z - a[:, :3] @ np.linalg.lstsq(a[:, :3], z, rcond=None)[0]
+    gap = float(np.sqrt(max(float(rp @ rp - rq @ rq), 0.0) / inl.sum()))
+    return gap > CURVATURE_SIGNIFICANCE * max(quad.sigma, 1e-12)
 
 
 def roi_mask(x, y, roi) -> np.ndarray:
@@ -218,7 +245,9 @@ def segment_cavity(
     ----------
     x : (cols,), y : (n_bscans,), height_map : (n_bscans, cols)
         World grid and surface z (mm), NaN where missing.
-    kind : {"plane", "quadratic"}
+    kind : {"plane", "quadratic", "auto"}
+        Pre-surface model (see :func:`fit_pre_surface`); with ``"auto"`` the choice is made
+        on the whole field and again on the final surround.
     threshold_mm : float, optional
         Depth below the pre-surface (along its normal) from which a cell is cavity; default
         ``max(6 sigma, min_threshold_mm)`` with sigma the robust residual scale of the fit.
@@ -243,7 +272,7 @@ def segment_cavity(
         raise ValueError(f"height_map: expected ({y.size}, {x.size}), got {z.shape}")
     valid = np.isfinite(z)
     xx, yy = np.meshgrid(x, y)
-    need = 3 if kind == "plane" else 6
+    need = 3 if kind in ("plane", "auto") else 6
     if valid.sum() < need:
         raise ValueError(f"height_map: only {int(valid.sum())} finite cells; cannot fit a {kind} pre-surface")
     if roi is not None:

@@ -215,8 +215,9 @@ def reconstruct(
         A scan from :func:`read_scan`, or its folder.
     method : {"robust", "argmax"}
         Surface detector (see :func:`detect_surface`).
-    pre_surface : {"plane", "quadratic"}
-        Model of the pre-ablation surface.
+    pre_surface : {"plane", "quadratic", "auto"}
+        Model of the pre-ablation surface (``"auto"``: the quadratic only where the
+        surface is measurably curved, see :func:`cavityplan.oct.fit_pre_surface`).
     roi : dict or sequence, optional
         Manual cavity ROI in world mm (``{"circle": [cx, cy, r]}`` or ``{"polygon": [[x, y], ...]}``);
         default: automatic segmentation.
