@@ -190,6 +190,41 @@ def test_overflowing_depth_raises_instead_of_returning_nan():
         predict_cavity([[1e300, 1e300, 0.0]], np.zeros(3), [0, 0, -1.0], flat)
 
 
+def test_large_calls_release_the_gil(rng):
+    # A Python thread counting while the core works: it only gets to count during the
+    # call if the call lets go of the GIL. The switch interval is set well above the
+    # call's length, so that a call holding the GIL is never interrupted by a forced switch.
+    import sys
+    import threading
+
+    model = random_model(rng)
+    pre = random_surface(rng, 1_000_000)
+    c, v = random_config(rng)
+    counts = {"n": 0}
+    stop = threading.Event()
+    started = threading.Event()
+
+    def count():
+        started.set()
+        while not stop.is_set():
+            counts["n"] += 1
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.5)
+    th = threading.Thread(target=count)
+    try:
+        th.start()
+        started.wait()
+        before = counts["n"]
+        cavityplan._core.forward_jacobian(pre, c, v, model._net, False)
+        during = counts["n"] - before
+    finally:
+        stop.set()
+        th.join()
+        sys.setswitchinterval(interval)
+    assert during > 1000, during
+
+
 @pytest.mark.parametrize("hidden", [1, 3, 6])
 def test_json_round_trip_is_exact(tmp_path, rng, hidden):
     model = random_model(rng, hidden)
