@@ -89,6 +89,8 @@ pub fn points<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow
 
 /// An (M, 3) float64 array as rows, checking the shape only (the core checks finiteness):
 /// a C-contiguous array is borrowed as it is, any other layout is copied once.
+/// As with numpy's own kernels, which also drop the GIL, a caller that writes to the
+/// array from another thread during the call gets whatever values the core happened to read.
 pub fn rows<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow<'a, [[f64; 3]]>> {
     let sh = a.shape();
     if sh.len() != 2 || sh[1] != 3 {
