@@ -238,7 +238,8 @@ pub struct CostImage<'a> {
 /// ```
 ///
 /// with g the positive axial gradient, t the positive step contrast (mean of the
-/// `step_window` rows below minus the mean of as many above), n_above the
+/// `step_window` rows below minus the mean of as many above, fewer at the image's
+/// edges, 0 on the top and bottom rows), n_above the
 /// tissue-bright pixels above the candidate (beyond `above_margin` rows, below the
 /// padding) and `pad` = 1 on the padding rows and `above_margin` rows below them.
 pub fn surface_cost(
@@ -307,6 +308,11 @@ fn cost_one(im: &CostImage<'_>, rows: usize, cols: usize, s: &CostSettings, dst:
     let mut tmax = vec![0f32; cols];
     let w = s.step_window;
     let step = |r: usize, c: usize| -> f32 {
+        // No rows above the top row (or below the bottom one): no contrast to measure there.
+        // (Taking the missing side as 0 made the top row's contrast the image's black level.)
+        if r == 0 || r + 1 >= rows {
+            return 0.0;
+        }
         let hi = (r + 1 + w).min(rows);
         let lo = r.saturating_sub(w);
         let nb = (hi - (r + 1).min(rows)).max(1) as f64;

@@ -107,3 +107,48 @@ def test_perturbations_are_seeded_and_carry_the_boundary():
     assert p.image.shape[1] == 120 and np.allclose(p.truth, b[0])
     with pytest.raises(KeyError, match="unknown perturbation 'blur'"):
         perturb("blur", img, b)
+
+
+def test_adding_a_black_level_leaves_the_surface_unchanged(rng):
+    """A constant offset (another device's black level) changes no gradient; it used to become the
+    top row's step contrast (no rows above it were taken as 0) and pull the path to row 0."""
+    from cavityplan.oct import detect_surface
+
+    s = 40 + 6 * np.sin(np.arange(120) / 11.0)
+    r = np.arange(100)[:, None]
+    img = 8.0 + np.clip(r - s[None, :] + 0.5, 0, 1) * 60.0 * np.exp(-np.maximum(r - s, 0) / 50.0)
+    img = (img + rng.normal(0, 3.0, img.shape)).astype(np.float32)
+    base = detect_surface(img)
+    assert np.nanmedian(np.abs(base - s)) < 0.5
+    for offset in (60.0, 1000.0):
+        np.testing.assert_allclose(detect_surface(img + offset), base, atol=1e-2, err_msg=str(offset))
+
+
+def test_bad_input_is_named():
+    from cavityplan.oct import detect_surface, detect_surfaces
+
+    img = np.random.default_rng(0).random((20, 10)).astype(np.float32)
+    bad = img.copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(ValueError, match=r"image: contains 1 non-finite"):
+        detect_surface(bad)
+    with pytest.raises(ValueError, match=r"images: contains 1 non-finite"):
+        detect_surfaces(bad[None])
+    with pytest.raises(ValueError, match=r"image: expected a 2-D"):
+        detect_surface(img[None])
+    with pytest.raises(ValueError, match=r"images: expected \(n_bscans, rows, cols\)"):
+        detect_surfaces(img)
+    with pytest.raises(ValueError, match=r"image: empty"):
+        detect_surface(np.zeros((0, 10)))
+    with pytest.raises(ValueError, match=r"images: empty"):
+        detect_surfaces(np.zeros((0, 20, 10)))
+    for method in ("robust", "argmax"):
+        with pytest.raises(ValueError, match=r"image: constant \(every pixel is 7\)"):
+            detect_surface(np.full((20, 10), 7.0), method)
+    with pytest.raises(ValueError, match=r"image: expected real-valued pixels"):
+        detect_surface(np.full((20, 10), "a"))
+    # a constant B-scan inside a stack is not an error: it has no surface (NaN rows)
+    st = np.stack([img * 100, np.full_like(img, 5.0)])
+    assert np.isnan(detect_surfaces(st)[1]).all()
+    # min_snr = 0 (keep every column) is a valid setting
+    assert np.isfinite(detect_surface(img * 100, min_snr=0.0)).all()

@@ -216,6 +216,7 @@ def numpy_cost(sm, pad, thr, floor, step_weight, w, above_weight, above_pixels, 
         below = sm[:, row + 1 : row + 1 + w].sum(axis=1) / max(min(row + 1 + w, r) - row - 1, 1)
         above = sm[:, max(row - w, 0) : row].sum(axis=1) / max(row - max(row - w, 0), 1)
         step[:, row] = np.maximum(below - above, 0.0)
+    step[:, [0, -1]] = 0.0  # no rows above the top row / below the bottom one
     t = step / np.maximum(step.max(axis=1, keepdims=True), fl)
     cost = -(1 - step_weight) * g - step_weight * t
     rows = np.arange(r)[None, :, None]

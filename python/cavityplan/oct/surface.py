@@ -142,14 +142,23 @@ def _options(options: dict) -> RobustOptions:
 
 
 def _as_stack(images, name="images") -> np.ndarray:
+    """Validated (n_bscans, rows, cols) float32 copy/view of ``images``; errors name ``name``."""
     a = np.asarray(images)
+    if a.dtype == object or a.dtype.kind not in "biuf":
+        raise ValueError(f"{name}: expected real-valued pixels, got dtype {a.dtype}")
     if a.ndim != 3:
         raise ValueError(f"{name}: expected (n_bscans, rows, cols), got shape {a.shape}")
-    if a.shape[1] < 3 or a.shape[2] < 1 or a.shape[0] < 1:
+    if a.size == 0:
+        raise ValueError(f"{name}: empty, got shape {a.shape}")
+    if a.shape[1] < 3:
         raise ValueError(f"{name}: expected at least 3 rows and 1 column per B-scan, got shape {a.shape}")
     a = a.astype(np.float32, copy=False)
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: contains non-finite pixels")
+        bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+        raise ValueError(f"{name}: contains {bad} non-finite (NaN or inf) pixels")
+    lo, hi = float(a.min()), float(a.max())
+    if hi <= lo:
+        raise ValueError(f"{name}: constant (every pixel is {lo:g}): there is no surface to detect")
     return a
 
 
@@ -339,7 +348,8 @@ def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared
     from .. import _core
 
     sm, fine, pad = _smooth(stack, opt, denoised)
-    floor = (3.0 * opt.min_snr * _mad_noise(sm)).astype(np.float32)
+    # (at least one noise unit: min_snr = 0 must not make the normalisers' floor 0)
+    floor = (3.0 * max(opt.min_snr, 1.0 / 3.0) * _mad_noise(sm)).astype(np.float32)
     thr = _otsu_batch(sm, pad) if opt.above_weight > 0 else np.full(sm.shape[0], np.inf, np.float32)
     # The cost image (see cavityplan/src/surface.rs, surface_cost): normalised fine gradient and
     # coarse step contrast, tissue-bright pixels above, padding rows.
@@ -485,11 +495,15 @@ def _neighbour_median(rows: np.ndarray, half: int) -> np.ndarray:
     return np.where(ok, med, np.nan)
 
 
-def _argmax_stack(stack: np.ndarray, denoised: bool, options: dict, full_scale: float, progress: bool) -> np.ndarray:
+def _argmax_options(options: dict) -> None:
     allowed = {"diameter", "sigma_color", "sigma_space"}
     bad = sorted(set(options) - allowed)
     if bad:
         raise TypeError(f"detect_surface: unknown option {bad[0]!r} for method 'argmax' (known: {', '.join(sorted(allowed))})")
+
+
+def _argmax_stack(stack: np.ndarray, denoised: bool, options: dict, full_scale: float, progress: bool) -> np.ndarray:
+    _argmax_options(options)
     d = int(options.get("diameter", PAPER_DIAMETER))
     sc = float(options.get("sigma_color", PAPER_SIGMA_COLOR))
     ss = float(options.get("sigma_space", PAPER_SIGMA_SPACE))
@@ -534,17 +548,23 @@ def detect_surfaces(images, method: str = "robust", *, denoised: bool = False, f
     Raises
     ------
     ValueError
-        Bad shape, non-finite pixels, unknown method or bad option values.
+        Bad shape, empty input, non-numeric or non-finite pixels, a constant input (every pixel
+        of every B-scan equal: nothing to detect; one constant B-scan of a stack gets NaN rows),
+        unknown method or bad option values.
     TypeError
         Unknown option name.
     """
-    stack = _as_stack(images)
+    return _detect(images, "images", method, denoised, full_scale, progress, options)
+
+
+def _detect(images, name, method, denoised, full_scale, progress, options) -> np.ndarray:
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    opt = replace(_options(options), full_scale=float(full_scale)) if method == "robust" else _argmax_options(options)
+    stack = _as_stack(images, name)
     if method == "argmax":
         return _argmax_stack(stack, denoised, options, full_scale, progress)
-    if method == "robust":
-        opt = replace(_options(options), full_scale=float(full_scale))
-        return _robust_stack(stack, opt, denoised, progress).astype(np.float64)
-    raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    return _robust_stack(stack, opt, denoised, progress).astype(np.float64)
 
 
 def detect_surface(image, method: str = "robust", *, denoised: bool = False, full_scale: float = 255.0, **options) -> np.ndarray:
@@ -573,4 +593,4 @@ def detect_surface(image, method: str = "robust", *, denoised: bool = False, ful
     a = np.asarray(image)
     if a.ndim != 2:
         raise ValueError(f"image: expected a 2-D B-scan (rows, cols), got shape {a.shape}")
-    return detect_surfaces(a[None], method, denoised=denoised, full_scale=full_scale, **options)[0]
+    return _detect(a[None], "image", method, denoised, full_scale, False, options)[0]
