@@ -129,7 +129,11 @@ def test_cli_bad_scan(tmp_path, capsys):
 
 def test_empty_surface_raises(tmp_path):
     f = write_scan(tmp_path / "air", np.full((2, 40, 30), 10.0), lateral_spacing_mm=0.01, axial_spacing_mm=0.005, bscan_spacing_mm=0.02)
+    with pytest.raises(ValueError, match=r"air.*images: constant \(every pixel is 10\)"):
+        reconstruct(f)  # a blank scan names its folder
+    rng = np.random.default_rng(0)
+    g = write_scan(tmp_path / "noise", rng.integers(8, 13, (2, 40, 30)).astype(np.uint8), lateral_spacing_mm=0.01, axial_spacing_mm=0.005, bscan_spacing_mm=0.02)
     with pytest.raises(ValueError, match="surface cells found"):
-        reconstruct(f)
+        reconstruct(g)
     with pytest.raises(ValueError, match="method"):
         reconstruct(f, "sobel")

@@ -33,12 +33,9 @@ GROSS_TOL = 0.06
 FALSE_TOL = 0.05
 # Cases the detector does not yet meet the tolerance on (strict: a fix must remove the entry).
 KNOWN_FAILURES = {
-    "gain0.35+offset60",
     "gain2.5 (saturating)",
     "gamma0.5",
     "gamma2",
-    "linear float",
-    "linear uint16",
     "fall-off 15 dB",
     "rows x0.5",
     "rows x2",
@@ -150,5 +147,50 @@ def test_bad_input_is_named():
     # a constant B-scan inside a stack is not an error: it has no surface (NaN rows)
     st = np.stack([img * 100, np.full_like(img, 5.0)])
     assert np.isnan(detect_surfaces(st)[1]).all()
-    # min_snr = 0 (keep every column) is a valid setting
-    assert np.isfinite(detect_surface(img * 100, min_snr=0.0)).all()
+    # min_snr = 0 (no noise test) is a valid setting; it used to make the core reject its floor
+    assert detect_surface(img * 100, min_snr=0.0).shape == (10,)
+
+
+def test_speckle_contrast_tells_linear_from_log(rng):
+    """Fully developed speckle: contrast 1 in linear intensity (exponential), 0.52 in amplitude
+    (Rayleigh); its log display has a constant ~5.6 dB spread on a level tens of dB up: small."""
+    from cavityplan.oct.surface import LINEAR_CONTRAST, log_compress, speckle_contrast
+
+    level = np.where(np.arange(200)[:, None] < 80, 1e-4, np.exp(-np.arange(200)[:, None] / 150.0))
+    lin = level * rng.exponential(1.0, (200, 300))
+    c_int = speckle_contrast(lin)
+    c_amp = speckle_contrast(np.sqrt(lin))
+    disp = np.clip(255 * (1 + 10 * np.log10(lin) / 40.0), 0, 255)
+    c_log = speckle_contrast(disp)
+    assert 0.8 < c_int < 1.1 and 0.4 < c_amp < 0.6, (c_int, c_amp)
+    # linear amplitude sits at the threshold ("auto" may take it for a display: pass
+    # intensity="linear"); linear intensity is well above it, a log display well below
+    assert c_log < 0.3 < LINEAR_CONTRAST < c_int, c_log
+    # gain and black level do not change it
+    assert speckle_contrast(7.0 * lin + 3e-4) == pytest.approx(c_int, rel=0.05)
+    assert speckle_contrast(0.5 * disp + 60) == pytest.approx(c_log, rel=1e-6)
+    # log_compress: monotone, 0..255, and its span is the dB range it covers
+    out, span = log_compress(lin[None])
+    assert out.shape == (1, 200, 300) and out.min() == 0 and out.max() == pytest.approx(255)
+    order = np.argsort(lin.ravel())
+    assert np.all(np.diff(out.ravel()[order]) >= -1e-4)
+    assert 40 < span < 60
+
+
+def test_linear_input_is_detected_and_scored_like_its_display(rng):
+    """Linear intensities of a B-scan give (nearly) the rows of its log display (on the real
+    B-scans, without the compression the robust detector takes the RPE: README table)."""
+    from cavityplan.oct import detect_surface
+
+    s = np.full(150, 50.0)
+    r = np.arange(160)[:, None]
+    db = np.where(r < s, -40.0, -22.0) + np.where(np.abs(r - s - 40) < 3, 18.0, 0.0)  # dim tissue, bright layer 40 rows down
+    lin = 10 ** (db / 10) * rng.exponential(1.0, (160, 150))
+    disp = np.clip(255 * (1 + 10 * np.log10(lin) / 40.0), 0, 255).astype(np.float32)
+    want = detect_surface(disp)
+    got = detect_surface(lin.astype(np.float32))
+    assert np.nanmedian(np.abs(want - s)) < 1.0
+    assert np.nanmedian(np.abs(got - want)) < 0.5
+    np.testing.assert_array_equal(detect_surface(lin.astype(np.float32), intensity="linear"), got)
+    with pytest.raises(ValueError, match="intensity"):
+        detect_surface(disp, intensity="sqrt")

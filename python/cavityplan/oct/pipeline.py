@@ -250,7 +250,12 @@ def reconstruct(
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     m = scan.meta
     t1 = time.perf_counter()
-    rows = detect_surfaces(scan.images, method, full_scale=m.full_scale, progress=progress, **(detect_options or {}))
+    try:
+        rows = detect_surfaces(scan.images, method, full_scale=m.full_scale, progress=progress, **(detect_options or {}))
+    except ValueError as e:
+        if scan.path is not None and str(e).startswith("images:"):  # bad pixels: name the scan
+            raise ValueError(f"{scan.path}: {e}") from e
+        raise
     t2 = time.perf_counter()
     x, y = scan.x(), scan.y()
     z = scan.surface_z(rows)  # seen through air: the refractive index never applies here

@@ -37,7 +37,7 @@ from .denoise import (
     gaussian,
 )
 
-__all__ = ["METHODS", "RobustOptions", "detect_surface", "detect_surfaces"]
+__all__ = ["LINEAR_CONTRAST", "METHODS", "RobustOptions", "detect_surface", "detect_surfaces", "log_compress", "speckle_contrast"]
 
 METHODS = ("robust", "argmax")
 
@@ -87,6 +87,11 @@ class RobustOptions:
         log display spanning this many dB over ``full_scale`` (0 = on the image as it is).
     full_scale : float
         Set from :func:`detect_surfaces`' ``full_scale``.
+    intensity : {"auto", "log", "linear"}
+        Scale of the input: "log" (a log display, as OCT devices export B-scans), "linear"
+        (linear intensity or amplitude: log-compressed first, see :func:`log_compress`), or
+        "auto": linear when the speckle contrast of the brightest tissue says so (see
+        :func:`speckle_contrast`, threshold :data:`LINEAR_CONTRAST`).
     fixed_pattern : bool
         Suppress fixed-pattern horizontal lines (reference reflections): rows that form a thin
         bright ridge in at least 90 % of the columns are replaced by interpolation from the rows
@@ -113,6 +118,7 @@ class RobustOptions:
     fixed_pattern: bool = True
     linearize_db: float = 0.0
     full_scale: float = 255.0
+    intensity: str = "auto"
 
     def __post_init__(self):
         for f in ("sigma_rows", "sigma_cols", "refine_sigma_cols", "above_pixels", "prior_rows"):
@@ -127,6 +133,8 @@ class RobustOptions:
             raise ValueError(f"echo_window, echo_drop: need window >= 0 and 0 < drop < 1, got {self.echo_window}, {self.echo_drop}")
         if self.above_margin < 0 or self.prior_bscans < 0:
             raise ValueError("above_margin, prior_bscans: must be >= 0")
+        if self.intensity not in ("auto", "log", "linear"):
+            raise ValueError(f"intensity: expected 'auto', 'log' or 'linear', got {self.intensity!r}")
         jc = tuple((int(j), float(c)) for j, c in self.jump_costs)
         if not jc or any(j < 1 or c < 0 for j, c in jc) or list(j for j, _ in jc) != sorted(j for j, _ in jc):
             raise ValueError(f"jump_costs: expected increasing (max_jump >= 1, cost >= 0) pairs, got {self.jump_costs}")
@@ -160,6 +168,77 @@ def _as_stack(images, name="images") -> np.ndarray:
     if hi <= lo:
         raise ValueError(f"{name}: constant (every pixel is {lo:g}): there is no surface to detect")
     return a
+
+
+# Speckle contrast (local std / local level above the black level) of the brightest tissue. Fully
+# developed speckle has contrast 1 in linear intensity and 0.52 in linear amplitude (Goodman); a
+# log display turns the multiplicative speckle into an additive ~5.6 dB spread on a level tens of
+# dB above the noise floor, i.e. a contrast of a few tenths at most (0.07-0.19 on the 18 real
+# B-scans, <= 0.46 with heavy added noise; see the README's robustness table). Above this the
+# input is taken for linear. Kept high because log-compressing a display again is far worse
+# (real B-scans: 160 px MAE) than missing linear data; linear amplitude (~0.5) needs
+# intensity="linear".
+LINEAR_CONTRAST = 0.5
+# log_compress's floor: 40 dB below the brightest tissue, the displayed range of common OCT viewers.
+LOG_FLOOR_DB = 40.0
+
+
+def speckle_contrast(image) -> float:
+    """Median speckle contrast of the brightest 5 % of an image's 5 x 5 neighbourhoods.
+
+    contrast = local std / (local mean - black level), the black level being the 1st percentile
+    of the local means (so an offset does not change it, nor does a gain); neighbourhoods touching
+    a saturated (maximum-valued) pixel are left out.
+
+    Parameters
+    ----------
+    image : ndarray, shape (rows, cols)
+
+    Returns
+    -------
+    float
+        About 1 for linear intensity, 0.5 for linear amplitude, well under 0.5 for a log display.
+    """
+    a = np.asarray(image, dtype=np.float64)
+    m = cv2.blur(a, (5, 5), borderType=cv2.BORDER_REFLECT)
+    sd = np.sqrt(np.maximum(cv2.blur(a * a, (5, 5), borderType=cv2.BORDER_REFLECT) - m * m, 0.0))
+    sat = cv2.blur((a >= a.max()).astype(np.float64), (5, 5), borderType=cv2.BORDER_REFLECT) > 0
+    if sat.all():
+        return 0.0
+    bg = float(np.percentile(m, 1))
+    sel = (m >= np.percentile(m[~sat], 95)) & ~sat & (m > bg)
+    if not sel.any():
+        return 0.0
+    return float(np.median(sd[sel] / (m[sel] - bg)))
+
+
+def log_compress(stack: np.ndarray) -> tuple[np.ndarray, float]:
+    """Linear intensities -> a log display: 10 log10(max(x - black, 0) + floor), scaled to 0..255.
+
+    ``black`` is the 0.1st percentile of the stack, ``floor`` :data:`LOG_FLOOR_DB` below its 99.9th
+    percentile (above black), so noise near black is not blown up.
+
+    Returns
+    -------
+    display : ndarray, shape (n, rows, cols), float32
+    span_db : float
+        The dB range that 0..255 spans (to linearise the display again).
+    """
+    a = np.asarray(stack, dtype=np.float64)
+    black = float(np.percentile(a, 0.1))
+    top = float(np.percentile(a, 99.9)) - black
+    if not top > 0:
+        top = float(a.max()) - black
+    floor = max(top, 1e-30) * 10.0 ** (-LOG_FLOOR_DB / 10.0)
+    db = 10.0 * np.log10(np.maximum(a - black, 0.0) + floor)
+    lo, hi = float(db.min()), float(db.max())
+    return (255.0 * (db - lo) / max(hi - lo, 1e-12)).astype(np.float32), hi - lo
+
+
+def _is_linear(stack: np.ndarray) -> bool:
+    """Whether a stack looks like linear intensity/amplitude (median contrast of up to 5 B-scans)."""
+    idx = np.unique(np.linspace(0, stack.shape[0] - 1, min(stack.shape[0], 5)).astype(int))
+    return float(np.median([speckle_contrast(stack[i]) for i in idx])) > LINEAR_CONTRAST
 
 
 def _jump_table(jump_costs) -> np.ndarray:
@@ -403,6 +482,12 @@ def _paths(base: np.ndarray, opt: RobustOptions, prior: np.ndarray | None = None
 
 
 def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progress: bool) -> np.ndarray:
+    if opt.intensity == "linear" or (opt.intensity == "auto" and _is_linear(stack)):
+        # Everything works on the log display, as for a device's export. (Placing the sub-pixel
+        # step on the linear intensities instead, linearize_db=span, was tried: the retina's
+        # weak first boundary then fails the noise test in 23 % of the columns.)
+        stack, _span_db = log_compress(stack)
+        opt = replace(opt, full_scale=255.0)
     prep = _prepare_progress(stack, opt, denoised, progress)
     rows = _refine(prep.grad, _paths(prep.base, opt), prep.noise, opt.min_snr)
     if stack.shape[0] > 1 and opt.prior_weight > 0 and opt.prior_bscans > 0:
