@@ -368,14 +368,14 @@ def synthetic_case(kind: str, seed: int) -> Perturbed:
     from ._synthetic import synthetic_stack
 
     if kind == "phantom, surface brightest":
-        # agar-like phantom: a thin specular surface echo (the brightest thing in the image) on a
-        # dim, fast-attenuating bulk, 16-bit
-        d = synthetic_stack(1, 200, 240, seed=seed, surface_row=60, tilt_rows=(20.0, 0.0), tissue_level=90.0, air_level=300.0, air_noise=150.0, attenuation_rows=25.0, full_scale=65535.0, depth_mm=0.15)
+        # agar-like phantom, linear 16-bit intensities: a thin specular surface echo, ~15 dB above
+        # the bulk scatter (the simulator's documented SD-OCT levels; the brightest thing in the
+        # image) on a dim, fast-attenuating bulk
+        d = synthetic_stack(1, 200, 240, seed=seed, surface_row=60, tilt_rows=(20.0, 0.0), tissue_level=2000.0, air_level=100.0, air_noise=40.0, attenuation_rows=25.0, full_scale=65535.0, depth_mm=0.15)
         img = d["images"][0].astype(np.float64)
         s = d["true_rows"][0]
         r = np.arange(img.shape[0])[:, None]
-        img += 20000.0 * np.exp(-0.5 * ((r - s[None, :]) / 1.0) ** 2) * np.random.default_rng(seed + 1).rayleigh(0.8, img.shape)
-        img[img > 0] *= 100.0  # bulk at 9000: the echo outshines it
+        img += 60000.0 * np.exp(-0.5 * ((r - s[None, :]) / 1.0) ** 2) * np.random.default_rng(seed + 1).rayleigh(0.8, img.shape)
         return Perturbed(np.clip(img, 0, 65535).astype(np.uint16), s, np.zeros(img.shape[1], bool), full_scale=65535.0, offset_px=0.0)
     if kind == "tilted 1.2 px/col":
         d = synthetic_stack(1, 420, 300, seed=seed, surface_row=200, tilt_rows=(360.0, 0.0), depth_mm=0.0)
