@@ -19,6 +19,7 @@ from cavityplan.oct.evaluate import find_real_oct, score_real
 from cavityplan.oct.robustness import (
     PERTURBATIONS,
     SYNTHETIC,
+    case_seed,
     load_real,
     perturb,
     score_case,
@@ -56,8 +57,7 @@ def _param(name):
 
 @pytest.mark.parametrize("name", [_param(n) for n in PERTURBATIONS])
 def test_robust_detector_under_perturbation(real, name):
-    k = list(PERTURBATIONS).index(name)
-    cases = [perturb(name, img, b, 1000 * k + i) for i, (_, img, b) in enumerate(real)]
+    cases = [perturb(name, img, b, case_seed(name, i)) for i, (_, img, b) in enumerate(real)]
     s = score_case(cases, "robust")
     assert s["mae"] <= MAE_TOL_PX, s
     assert s["gross"] <= GROSS_TOL, s
@@ -194,3 +194,19 @@ def test_linear_input_is_detected_and_scored_like_its_display(rng):
     np.testing.assert_array_equal(detect_surface(lin.astype(np.float32), intensity="linear"), got)
     with pytest.raises(ValueError, match="intensity"):
         detect_surface(disp, intensity="sqrt")
+
+
+def test_constant_columns_have_no_surface(rng):
+    """Registration padding at the sides (exact zeros): no row there, not even next to tissue."""
+    from cavityplan.oct import detect_surface, detect_surfaces
+
+    s = np.full(100, 40.0)
+    r = np.arange(90)[:, None]
+    img = (10.0 + np.clip(r - s + 0.5, 0, 1) * 120.0 + rng.normal(0, 4.0, (90, 100))).astype(np.float32)
+    img[:, :12] = 0.0
+    img[:, -7:] = 0.0
+    out = detect_surface(img)
+    assert np.isnan(out[:12]).all() and np.isnan(out[-7:]).all()
+    assert np.nanmax(np.abs(out[14:-9] - 40.0)) < 1.0
+    st = detect_surfaces(np.stack([img, img[:, ::-1]]))
+    assert np.isnan(st[0, :12]).all() and np.isnan(st[1, -12:]).all()

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,7 @@ from .evaluate import DELINEATION_OFFSET_PX, _read_boundary, find_real_oct
 from .io import read_scan
 from .surface import METHODS, detect_surface
 
-__all__ = ["Perturbed", "PERTURBATIONS", "SYNTHETIC", "synthetic_case", "load_real", "perturb", "score_case", "run_study", "GROSS_PX"]
+__all__ = ["Perturbed", "PERTURBATIONS", "SYNTHETIC", "synthetic_case", "load_real", "perturb", "score_case", "run_study", "case_seed", "GROSS_PX"]
 
 GROSS_PX = 5.0
 # The real B-scans are a log display; ~40 dB over the 8-bit range is typical of OCT exports.
@@ -300,6 +301,32 @@ def _shadow(img, b, rng):
     return _keep(_u8(a), b)
 
 
+def _crop_top_touch(img, b, rng):
+    # tissue touching the top edge: crop so that the shallowest boundary point is at row 1
+    k = max(0, int(np.floor(np.nanmin(b))) - 1)
+    return _keep(_u8(img[k:]), b - k)
+
+
+def _zero_sides(img, b, rng):
+    # registration padding at the sides: the first 40 and last 25 columns are exact zeros
+    a = img.copy()
+    c = a.shape[1]
+    empty = np.zeros(c, dtype=bool)
+    empty[:40] = True
+    empty[c - 25 :] = True
+    a[:, empty] = 0.0
+    t = b.copy()
+    t[empty] = np.nan
+    return Perturbed(image=_u8(a), truth=t, no_tissue=empty)
+
+
+def _zero_bottom(img, b, rng):
+    # zero padding at the bottom (a shifted registration): the last 60 rows are exact zeros
+    a = img.copy()
+    a[-60:] = 0.0
+    return _keep(_u8(a), b)
+
+
 PERTURBATIONS: dict[str, Callable] = {
     "none": _none,
     "gain0.35+offset60": _gain_offset_low,
@@ -319,7 +346,10 @@ PERTURBATIONS: dict[str, Callable] = {
     "specular band": _specular_band,
     "specular streaks": _specular_streak,
     "crop top (surface 4 px)": _crop_top,
+    "crop top (surface 1 px)": _crop_top_touch,
     "crop bottom (+30 px)": _crop_bottom,
+    "zero bottom rows": _zero_bottom,
+    "zero side columns": _zero_sides,
     "shift down 200 px": _shift_down,
     "cols x0.5": _resample_cols(0.5),
     "cols x2": _resample_cols(2.0),
@@ -421,19 +451,24 @@ def score_case(cases: list[Perturbed], method: str) -> dict:
     }
 
 
+def case_seed(name: str, index: int, seed: int = 0) -> int:
+    """Seed of B-scan ``index`` under perturbation ``name``: stable when cases are added."""
+    return seed + 1000 * (zlib.crc32(name.encode()) % 100_000) + index
+
+
 def run_study(real=None, names=None, methods=METHODS, seed: int = 0, synthetic: bool = True) -> dict:
     """Scores every method on every perturbation (and the synthetic cases): ``{case: {method: score}}``.
 
     ``real`` is the output of :func:`load_real` (loaded from the default folder when None); B-scan
-    i of perturbation k uses seed ``seed + 1000 * k + i``.
+    i of perturbation ``name`` uses seed :func:`case_seed` (name, i, seed).
     """
     real = load_real() if real is None else real
     sel = None if names is None else set(names)
     out = {}
-    for k, name in enumerate(PERTURBATIONS):
+    for name in PERTURBATIONS:
         if sel is not None and name not in sel:
             continue
-        cases = [perturb(name, img, b, seed + 1000 * k + i) for i, (_, img, b) in enumerate(real)]
+        cases = [perturb(name, img, b, case_seed(name, i, seed)) for i, (_, img, b) in enumerate(real)]
         out[name] = {m: score_case(cases, m) for m in methods}
     for k, kind in enumerate(SYNTHETIC if synthetic else ()):
         key = "synthetic: " + kind

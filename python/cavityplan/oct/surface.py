@@ -500,6 +500,9 @@ def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progres
         else:
             echo_img = prep.fine
         rows = _echo_peak(echo_img, rows, opt.echo_window, opt.echo_drop)
+    # A column that is constant in the input (registration padding at the sides, a dead
+    # A-scan) has no surface, whatever the smoothing spread into it from its neighbours.
+    rows[stack.max(axis=1) <= stack.min(axis=1)] = np.nan
     return rows
 
 
