@@ -223,14 +223,16 @@ MEASURED = {
     "berm": (0.873, 0.020, 0.001, 0.0021, 0.0279, 0.944, 0.886),
     "elliptic": (0.863, 0.013, 0.001, 0.0022, 0.0420, 0.848, 0.829),
     "tilted": (0.865, 0.046, 0.298, 0.0257, 0.0208, 0.902, 0.898),
-    "curved": (0.766, 0.021, 0.539, 0.0065, 0.0211, 0.921, 0.906),
+    "curved": (0.754, 0.036, 0.544, 0.0109, 0.0212, 0.918, 0.904),  # 3.6 mm field (02:16 UTC)
     "shallow": (0.808, 0.031, 0.002, 0.0022, 0.0100, 0.898, 0.867),
     "deep": (0.902, 0.026, 0.001, 0.0022, 0.0389, 0.944, 0.904),
     "tissue": (0.865, 0.029, 0.002, 0.0020, 0.0235, 0.923, 0.890),
+    # A combination (02:16 UTC): a berm on a strongly curved phantom, both fixes at once.
+    "berm+curved": (0.555, 0.022, 0.606, 0.0371, 0.0222, 0.936, 0.937),
 }
 
 
-@pytest.mark.parametrize("family", [pytest.param(f, marks=pytest.mark.slow) if f == "tilted" else f for f in MEASURED])
+@pytest.mark.parametrize("family", [pytest.param(f, marks=pytest.mark.slow) if f in ("tilted", "berm+curved") else f for f in MEASURED])
 def test_pipeline_against_the_truth_per_family(family, tmp_path):
     """The whole pipeline (OCT reconstruction, automatic local surface, top-15 % centre, signed ROI
     tuples, H = 1 fit, Table I) on one model of each family, scored against the answer key.
@@ -245,6 +247,7 @@ def test_pipeline_against_the_truth_per_family(family, tmp_path):
     s = run["summary"]
     assert not (tmp_path / family).exists()  # the simulated set is removed unless keep=True
     assert family_markdown([run]).splitlines()[2].startswith(f"| {family} | ")
+    assert run["cavities"][0]["error"] is None
     assert s["cavities"] == 6 and s["failures"] == 0 and s["skipped_models"] == 0 and s["test_cavities_scored"] == 3
     assert s["roi_iou_min"] > roi - 0.03
     assert s["center_err_mm_max"] < 1.5 * centre
@@ -252,3 +255,38 @@ def test_pipeline_against_the_truth_per_family(family, tmp_path):
     assert s["plane_offset_mm_max_abs"] < gap + 0.003
     assert s["rmse_truth_mm"] < 1.25 * rmse
     assert s["dice_min"] > dice - 0.02 and s["dice_truth_min"] > dice_t - 0.02
+
+
+def test_families_combine():
+    from cavityplan.simulate.families import combine_families
+
+    bc = get_family("berm+curved")
+    assert bc.name == "berm+curved" and bc.tissue == FAMILIES["berm"].tissue
+    assert bc.curvature_radius_mm == FAMILIES["curved"].curvature_radius_mm
+    # Field widenings add up (berm 0.8 mm, curved 0.4 mm over 3.2 mm); windows multiply.
+    assert bc.min_field_mm == pytest.approx(4.4) and bc.window_scale == pytest.approx(1.6)
+    sd = get_family("steady+deep")
+    assert sd.law == "steady" and sd.energy_scale == pytest.approx(2.2) and sd.window_scale == pytest.approx(1.3 * 1.6)
+    assert get_family("shallow+deep").energy_scale == pytest.approx(0.44)
+    assert get_family("default+berm") is FAMILIES["berm"]
+    with pytest.raises(ValueError, match="sets beam.order to both 10.0 and 2.0"):
+        get_family("tophat+steady")
+    with pytest.raises(ValueError, match="tilted and curved both draw the pre-surface"):
+        get_family("tilted+curved")
+    with pytest.raises(ValueError, match="names a family twice"):
+        combine_families(["berm", "berm"])
+    with pytest.raises(ValueError, match="unknown family 'rim'"):
+        get_family("berm+rim")
+    t = simulate_cavity("agar-1.5-mid", 2, settings=family_settings(bc, SPARSE), family="berm+curved").truth
+    assert t.simulation["family"]["name"] == "berm+curved" and t.pre_surface.kind == "height_map"
+    assert -t.depth_map.min() > 0.08 * t.depth_map.max()
+
+
+def test_cli_simulates_a_family(tmp_path, capsys):
+    from cavityplan import cli
+
+    out = tmp_path / "ds"
+    assert cli.main(["simulate", str(out), "--quick", "--models", "agar-2.5-low", "--family", "shallow", "--no-progress", "--workers", "1"]) == 0
+    assert "agar-2.5-low" in capsys.readouterr().out
+    assert cli.main(["simulate", str(tmp_path / "x"), "--quick", "--family", "laser-x", "--no-progress"]) == 2
+    assert "unknown family 'laser-x'" in capsys.readouterr().err

@@ -61,6 +61,8 @@ Every family draws from the default's random streams (same galvo jitter, surface
 shot jitter, noise and OCT artefacts for a given seed, model and cavity), so a
 comparison between families is paired: the physics is all that differs.
 
+Families combine with ``+`` (``"berm+curved"``: :func:`combine_families`).
+
 Use ``simulate_cavity(..., family=NAME)`` / ``simulate_dataset(..., family=NAME)``
 (``cavityplan simulate --family NAME``); :func:`family_settings` enlarges a scan's
 field and window where a family needs it.
@@ -72,7 +74,7 @@ import math
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 
-__all__ = ["FAMILIES", "Family", "family_settings", "get_family"]
+__all__ = ["FAMILIES", "Family", "combine_families", "family_settings", "get_family"]
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,9 @@ class Family:
         }
 
 
+#: The default scan field (``ScanSettings.field_mm``) that families widen.
+_BASE_FIELD_MM = 3.2
+
 _FAMILIES = [
     Family("default", "the simulator's own physics (README 'Simulator')"),
     Family(
@@ -181,6 +186,7 @@ _FAMILIES = [
         "curved",
         "strongly curved surface: dome R 4-7, bowl R 5-9, cylinder R 3-6 mm",
         curvature_radius_mm={"dome": (4.0, 7.0), "bowl": (5.0, 9.0), "cylinder": (3.0, 6.0)},
+        min_field_mm=3.6,
         window_scale=1.6,
     ),
     Family("shallow", "0.2 x the shot energy: near-threshold, shallow narrow craters", energy_scale=0.2),
@@ -197,18 +203,69 @@ FAMILIES = MappingProxyType({f.name: f for f in _FAMILIES})
 
 
 def get_family(name) -> Family:
-    """The :class:`Family` called ``name``.
+    """The :class:`Family` called ``name``; ``"a+b"`` combines families (:func:`combine_families`).
 
     Raises
     ------
     ValueError
-        Unknown name (the message lists the known ones).
+        Unknown name (the message lists the known ones), or families that cannot combine.
     """
     if isinstance(name, Family):
         return name
+    if isinstance(name, str) and "+" in name:
+        return combine_families([get_family(part) for part in name.split("+")])
     if not isinstance(name, str) or name not in FAMILIES:
         raise ValueError(f"family: unknown family {name!r}; known families are {', '.join(FAMILIES)}")
     return FAMILIES[name]
+
+
+def combine_families(families) -> Family:
+    """One family applying the changes of several (e.g. a berm on a strongly curved phantom).
+
+    Rules: the steady-state law wins over blow-off; beam / laser / tissue changes are merged
+    (the same field changed to two different values is an error); energy scales multiply;
+    at most one of them may draw its own pre-surface (``tilted`` or ``curved``); the field
+    widenings beyond the default 3.2 mm add up (a berm's ring on a stretched footprint) and
+    the window scales multiply. ``default`` adds nothing.
+
+    Raises
+    ------
+    ValueError
+        Fewer than one family after dropping ``default``, a family given twice, two
+        families setting the same parameter differently, or two that draw the surface.
+    """
+    fams = [get_family(f) for f in families]
+    names = [f.name for f in fams]
+    if len(set(names)) != len(names):
+        raise ValueError(f"family: {'+'.join(names)} names a family twice")
+    fams = [f for f in fams if f.name != "default"] or [FAMILIES["default"]]
+    if len(fams) == 1:
+        return fams[0]
+    merged: dict = {"beam": {}, "laser": {}, "tissue": {}}
+    for f in fams:
+        for part in merged:
+            for key, val in getattr(f, part).items():
+                if key in merged[part] and merged[part][key] != val:
+                    raise ValueError(f"family: {'+'.join(names)} sets {part}.{key} to both {merged[part][key]} and {val}")
+                merged[part][key] = val
+    surf = [f for f in fams if f.plane_tilt_deg is not None or f.curvature_radius_mm is not None]
+    if len(surf) > 1:
+        raise ValueError(f"family: {'+'.join(names)}: {surf[0].name} and {surf[1].name} both draw the pre-surface")
+    s0 = surf[0] if surf else None
+    return Family(
+        "+".join(f.name for f in fams),
+        "; ".join(f.why for f in fams),
+        law="steady" if any(f.law == "steady" for f in fams) else "blowoff",
+        beam=merged["beam"],
+        laser=merged["laser"],
+        tissue=merged["tissue"],
+        energy_scale=math.prod(f.energy_scale for f in fams),
+        plane_tilt_deg=None if s0 is None else s0.plane_tilt_deg,
+        max_incidence_deg=None if s0 is None else s0.max_incidence_deg,
+        curvature_radius_mm=None if s0 is None else s0.curvature_radius_mm,
+        min_field_mm=_BASE_FIELD_MM + sum(max(0.0, f.min_field_mm - _BASE_FIELD_MM) for f in fams),
+        window_scale=math.prod(f.window_scale for f in fams),
+    )
 
 
 def family_settings(family, settings):
