@@ -37,7 +37,7 @@ from .denoise import (
     gaussian,
 )
 
-__all__ = ["METHODS", "RobustOptions", "detect_surface", "detect_surfaces"]
+__all__ = ["LINEAR_CONTRAST", "METHODS", "RobustOptions", "detect_surface", "detect_surfaces", "log_compress", "speckle_contrast"]
 
 METHODS = ("robust", "argmax")
 
@@ -87,6 +87,11 @@ class RobustOptions:
         log display spanning this many dB over ``full_scale`` (0 = on the image as it is).
     full_scale : float
         Set from :func:`detect_surfaces`' ``full_scale``.
+    intensity : {"auto", "log", "linear"}
+        Scale of the input: "log" (a log display, as OCT devices export B-scans), "linear"
+        (linear intensity or amplitude: log-compressed first, see :func:`log_compress`), or
+        "auto": linear when the speckle contrast of the brightest tissue says so (see
+        :func:`speckle_contrast`, threshold :data:`LINEAR_CONTRAST`).
     fixed_pattern : bool
         Suppress fixed-pattern horizontal lines (reference reflections): rows that form a thin
         bright ridge in at least 90 % of the columns are replaced by interpolation from the rows
@@ -113,6 +118,7 @@ class RobustOptions:
     fixed_pattern: bool = True
     linearize_db: float = 0.0
     full_scale: float = 255.0
+    intensity: str = "auto"
 
     def __post_init__(self):
         for f in ("sigma_rows", "sigma_cols", "refine_sigma_cols", "above_pixels", "prior_rows"):
@@ -127,6 +133,8 @@ class RobustOptions:
             raise ValueError(f"echo_window, echo_drop: need window >= 0 and 0 < drop < 1, got {self.echo_window}, {self.echo_drop}")
         if self.above_margin < 0 or self.prior_bscans < 0:
             raise ValueError("above_margin, prior_bscans: must be >= 0")
+        if self.intensity not in ("auto", "log", "linear"):
+            raise ValueError(f"intensity: expected 'auto', 'log' or 'linear', got {self.intensity!r}")
         jc = tuple((int(j), float(c)) for j, c in self.jump_costs)
         if not jc or any(j < 1 or c < 0 for j, c in jc) or list(j for j, _ in jc) != sorted(j for j, _ in jc):
             raise ValueError(f"jump_costs: expected increasing (max_jump >= 1, cost >= 0) pairs, got {self.jump_costs}")
@@ -142,15 +150,95 @@ def _options(options: dict) -> RobustOptions:
 
 
 def _as_stack(images, name="images") -> np.ndarray:
+    """Validated (n_bscans, rows, cols) float32 copy/view of ``images``; errors name ``name``."""
     a = np.asarray(images)
+    if a.dtype == object or a.dtype.kind not in "biuf":
+        raise ValueError(f"{name}: expected real-valued pixels, got dtype {a.dtype}")
     if a.ndim != 3:
         raise ValueError(f"{name}: expected (n_bscans, rows, cols), got shape {a.shape}")
-    if a.shape[1] < 3 or a.shape[2] < 1 or a.shape[0] < 1:
+    if a.size == 0:
+        raise ValueError(f"{name}: empty, got shape {a.shape}")
+    if a.shape[1] < 3:
         raise ValueError(f"{name}: expected at least 3 rows and 1 column per B-scan, got shape {a.shape}")
     a = a.astype(np.float32, copy=False)
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: contains non-finite pixels")
+        bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+        raise ValueError(f"{name}: contains {bad} non-finite (NaN or inf) pixels")
+    lo, hi = float(a.min()), float(a.max())
+    if hi <= lo:
+        raise ValueError(f"{name}: constant (every pixel is {lo:g}): there is no surface to detect")
     return a
+
+
+# Speckle contrast (local std / local level above the black level) of the brightest tissue. Fully
+# developed speckle has contrast 1 in linear intensity and 0.52 in linear amplitude (Goodman); a
+# log display turns the multiplicative speckle into an additive ~5.6 dB spread on a level tens of
+# dB above the noise floor, i.e. a contrast of a few tenths at most (0.07-0.19 on the 18 real
+# B-scans, <= 0.46 with heavy added noise; see the README's robustness table). Above this the
+# input is taken for linear. Kept high because log-compressing a display again is far worse
+# (real B-scans: 160 px MAE) than missing linear data; linear amplitude (~0.5) needs
+# intensity="linear".
+LINEAR_CONTRAST = 0.5
+# log_compress's floor: 40 dB below the brightest tissue, the displayed range of common OCT viewers.
+LOG_FLOOR_DB = 40.0
+
+
+def speckle_contrast(image) -> float:
+    """Median speckle contrast of the brightest 5 % of an image's 5 x 5 neighbourhoods.
+
+    contrast = local std / (local mean - black level), the black level being the 1st percentile
+    of the local means (so an offset does not change it, nor does a gain); neighbourhoods touching
+    a saturated (maximum-valued) pixel are left out.
+
+    Parameters
+    ----------
+    image : ndarray, shape (rows, cols)
+
+    Returns
+    -------
+    float
+        About 1 for linear intensity, 0.5 for linear amplitude, well under 0.5 for a log display.
+    """
+    a = np.asarray(image, dtype=np.float64)
+    m = cv2.blur(a, (5, 5), borderType=cv2.BORDER_REFLECT)
+    sd = np.sqrt(np.maximum(cv2.blur(a * a, (5, 5), borderType=cv2.BORDER_REFLECT) - m * m, 0.0))
+    sat = cv2.blur((a >= a.max()).astype(np.float64), (5, 5), borderType=cv2.BORDER_REFLECT) > 0
+    if sat.all():
+        return 0.0
+    bg = float(np.percentile(m, 1))
+    sel = (m >= np.percentile(m[~sat], 95)) & ~sat & (m > bg)
+    if not sel.any():
+        return 0.0
+    return float(np.median(sd[sel] / (m[sel] - bg)))
+
+
+def log_compress(stack: np.ndarray) -> tuple[np.ndarray, float]:
+    """Linear intensities -> a log display: 10 log10(max(x - black, 0) + floor), scaled to 0..255.
+
+    ``black`` is the 0.1st percentile of the stack, ``floor`` :data:`LOG_FLOOR_DB` below its 99.9th
+    percentile (above black), so noise near black is not blown up.
+
+    Returns
+    -------
+    display : ndarray, shape (n, rows, cols), float32
+    span_db : float
+        The dB range that 0..255 spans (to linearise the display again).
+    """
+    a = np.asarray(stack, dtype=np.float64)
+    black = float(np.percentile(a, 0.1))
+    top = float(np.percentile(a, 99.9)) - black
+    if not top > 0:
+        top = float(a.max()) - black
+    floor = max(top, 1e-30) * 10.0 ** (-LOG_FLOOR_DB / 10.0)
+    db = 10.0 * np.log10(np.maximum(a - black, 0.0) + floor)
+    lo, hi = float(db.min()), float(db.max())
+    return (255.0 * (db - lo) / max(hi - lo, 1e-12)).astype(np.float32), hi - lo
+
+
+def _is_linear(stack: np.ndarray) -> bool:
+    """Whether a stack looks like linear intensity/amplitude (median contrast of up to 5 B-scans)."""
+    idx = np.unique(np.linspace(0, stack.shape[0] - 1, min(stack.shape[0], 5)).astype(int))
+    return float(np.median([speckle_contrast(stack[i]) for i in idx])) > LINEAR_CONTRAST
 
 
 def _jump_table(jump_costs) -> np.ndarray:
@@ -339,7 +427,8 @@ def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared
     from .. import _core
 
     sm, fine, pad = _smooth(stack, opt, denoised)
-    floor = (3.0 * opt.min_snr * _mad_noise(sm)).astype(np.float32)
+    # (at least one noise unit: min_snr = 0 must not make the normalisers' floor 0)
+    floor = (3.0 * max(opt.min_snr, 1.0 / 3.0) * _mad_noise(sm)).astype(np.float32)
     thr = _otsu_batch(sm, pad) if opt.above_weight > 0 else np.full(sm.shape[0], np.inf, np.float32)
     # The cost image (see cavityplan/src/surface.rs, surface_cost): normalised fine gradient and
     # coarse step contrast, tissue-bright pixels above, padding rows.
@@ -393,6 +482,12 @@ def _paths(base: np.ndarray, opt: RobustOptions, prior: np.ndarray | None = None
 
 
 def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progress: bool) -> np.ndarray:
+    if opt.intensity == "linear" or (opt.intensity == "auto" and _is_linear(stack)):
+        # Everything works on the log display, as for a device's export. (Placing the sub-pixel
+        # step on the linear intensities instead, linearize_db=span, was tried: the retina's
+        # weak first boundary then fails the noise test in 23 % of the columns.)
+        stack, _span_db = log_compress(stack)
+        opt = replace(opt, full_scale=255.0)
     prep = _prepare_progress(stack, opt, denoised, progress)
     rows = _refine(prep.grad, _paths(prep.base, opt), prep.noise, opt.min_snr)
     if stack.shape[0] > 1 and opt.prior_weight > 0 and opt.prior_bscans > 0:
@@ -485,11 +580,15 @@ def _neighbour_median(rows: np.ndarray, half: int) -> np.ndarray:
     return np.where(ok, med, np.nan)
 
 
-def _argmax_stack(stack: np.ndarray, denoised: bool, options: dict, full_scale: float, progress: bool) -> np.ndarray:
+def _argmax_options(options: dict) -> None:
     allowed = {"diameter", "sigma_color", "sigma_space"}
     bad = sorted(set(options) - allowed)
     if bad:
         raise TypeError(f"detect_surface: unknown option {bad[0]!r} for method 'argmax' (known: {', '.join(sorted(allowed))})")
+
+
+def _argmax_stack(stack: np.ndarray, denoised: bool, options: dict, full_scale: float, progress: bool) -> np.ndarray:
+    _argmax_options(options)
     d = int(options.get("diameter", PAPER_DIAMETER))
     sc = float(options.get("sigma_color", PAPER_SIGMA_COLOR))
     ss = float(options.get("sigma_space", PAPER_SIGMA_SPACE))
@@ -534,17 +633,23 @@ def detect_surfaces(images, method: str = "robust", *, denoised: bool = False, f
     Raises
     ------
     ValueError
-        Bad shape, non-finite pixels, unknown method or bad option values.
+        Bad shape, empty input, non-numeric or non-finite pixels, a constant input (every pixel
+        of every B-scan equal: nothing to detect; one constant B-scan of a stack gets NaN rows),
+        unknown method or bad option values.
     TypeError
         Unknown option name.
     """
-    stack = _as_stack(images)
+    return _detect(images, "images", method, denoised, full_scale, progress, options)
+
+
+def _detect(images, name, method, denoised, full_scale, progress, options) -> np.ndarray:
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    opt = replace(_options(options), full_scale=float(full_scale)) if method == "robust" else _argmax_options(options)
+    stack = _as_stack(images, name)
     if method == "argmax":
         return _argmax_stack(stack, denoised, options, full_scale, progress)
-    if method == "robust":
-        opt = replace(_options(options), full_scale=float(full_scale))
-        return _robust_stack(stack, opt, denoised, progress).astype(np.float64)
-    raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    return _robust_stack(stack, opt, denoised, progress).astype(np.float64)
 
 
 def detect_surface(image, method: str = "robust", *, denoised: bool = False, full_scale: float = 255.0, **options) -> np.ndarray:
@@ -573,4 +678,4 @@ def detect_surface(image, method: str = "robust", *, denoised: bool = False, ful
     a = np.asarray(image)
     if a.ndim != 2:
         raise ValueError(f"image: expected a 2-D B-scan (rows, cols), got shape {a.shape}")
-    return detect_surfaces(a[None], method, denoised=denoised, full_scale=full_scale, **options)[0]
+    return _detect(a[None], "image", method, denoised, full_scale, False, options)[0]
