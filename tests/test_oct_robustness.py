@@ -38,7 +38,6 @@ KNOWN_FAILURES = {
     "gamma0.5",
     "gamma2",
     "fall-off 15 dB",
-    "rows x0.5",
     "rows x2",
 }
 
@@ -57,7 +56,7 @@ def _param(name):
 
 @pytest.mark.parametrize("name", [_param(n) for n in PERTURBATIONS])
 def test_robust_detector_under_perturbation(real, name):
-    cases = [perturb(name, img, b, case_seed(name, i)) for i, (_, img, b) in enumerate(real)]
+    cases = [perturb(name, img, b, case_seed(name, i), dz) for i, (_, img, b, dz) in enumerate(real)]
     s = score_case(cases, "robust")
     assert s["mae"] <= MAE_TOL_PX, s
     assert s["gross"] <= GROSS_TOL, s
@@ -74,7 +73,7 @@ def test_robust_detector_on_synthetic_non_retina(kind):
 @needs_real
 def test_unperturbed_case_equals_the_real_data_score(real):
     """The study's scoring of "none" is evaluate.score_real's (same images, same convention)."""
-    cases = [perturb("none", img, b) for _, img, b in real]
+    cases = [perturb("none", img, b, 0, dz) for _, img, b, dz in real]
     want = score_real(ROOT, methods=("robust",))["robust"]
     got = score_case(cases, "robust")
     assert got["columns"] == want["columns"] == 11322
@@ -104,6 +103,29 @@ def test_perturbations_are_seeded_and_carry_the_boundary():
     assert p.image.shape[1] == 120 and np.allclose(p.truth, b[0])
     with pytest.raises(KeyError, match="unknown perturbation 'blur'"):
         perturb("blur", img, b)
+
+
+def test_perturbed_row_spacing_follows_the_resampling():
+    img, b = _step()
+    assert perturb("none", img, b, axial_spacing_mm=0.004).axial_spacing_mm == 0.004
+    assert perturb("rows x0.5", img, b, axial_spacing_mm=0.004).axial_spacing_mm == pytest.approx(0.008)
+    assert perturb("rows x2", img, b, axial_spacing_mm=0.004).axial_spacing_mm == pytest.approx(0.002)
+    assert perturb("rows x2", img, b).axial_spacing_mm == 0.0
+
+
+def test_echo_window_is_capped_in_depth_when_the_row_spacing_is_known():
+    from cavityplan.oct.surface import ECHO_SPAN_MM, RobustOptions, _echo_rows
+
+    assert _echo_rows(RobustOptions()) == 4  # unknown spacing: rows as given
+    assert _echo_rows(RobustOptions(axial_spacing_mm=0.0038716)) == 4  # the real data's rows
+    assert _echo_rows(RobustOptions(axial_spacing_mm=0.0035)) == 4  # the simulator's full set
+    assert _echo_rows(RobustOptions(axial_spacing_mm=2 * 0.0038716)) == 2
+    assert _echo_rows(RobustOptions(axial_spacing_mm=0.001)) == 4  # never more than echo_window
+    assert _echo_rows(RobustOptions(axial_spacing_mm=10 * ECHO_SPAN_MM)) == 1
+    assert _echo_rows(RobustOptions(axial_spacing_mm=0.01, echo_window=0)) == 0
+    for bad in (-0.001, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="axial_spacing_mm"):
+            RobustOptions(axial_spacing_mm=bad)
 
 
 def test_adding_a_black_level_leaves_the_surface_unchanged(rng):

@@ -27,7 +27,7 @@ import argparse
 import sys
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -63,6 +63,9 @@ class Perturbed:
     offset_px : float
         Delineation offset in original rows added to the robust method's rows (0.8 for the real
         data's convention, 0 for synthetic truth).
+    axial_spacing_mm : float
+        Row spacing of ``image`` in mm as its header would give it (0 = unknown); passed to the
+        robust detector.
     """
 
     image: np.ndarray
@@ -71,10 +74,11 @@ class Perturbed:
     row_scale: float = 1.0
     full_scale: float = 255.0
     offset_px: float = DELINEATION_OFFSET_PX
+    axial_spacing_mm: float = 0.0
 
 
-def load_real(root=None) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(name, image float32 (rows, cols) in 0..255, boundary (cols,)) of every real B-scan.
+def load_real(root=None) -> list[tuple[str, np.ndarray, np.ndarray, float]]:
+    """(name, image float32 (rows, cols) in 0..255, boundary (cols,), axial spacing mm) of every real B-scan.
 
     Raises
     ------
@@ -89,9 +93,10 @@ def load_real(root=None) -> list[tuple[str, np.ndarray, np.ndarray]]:
         raise FileNotFoundError(f"{root}: no scans with top_boundary.csv")
     out = []
     for d in scans:
-        img = read_scan(d).images[0].astype(np.float32)
+        scan = read_scan(d)
+        img = scan.images[0].astype(np.float32)
         b = _read_boundary(d / "top_boundary.csv")[: img.shape[1]]
-        out.append((d.name, img, b))
+        out.append((d.name, img, b, float(scan.meta.axial_spacing_mm)))
     return out
 
 
@@ -361,7 +366,7 @@ PERTURBATIONS: dict[str, Callable] = {
 }
 
 
-def perturb(name: str, img: np.ndarray, boundary: np.ndarray, seed: int = 0) -> Perturbed:
+def perturb(name: str, img: np.ndarray, boundary: np.ndarray, seed: int = 0, axial_spacing_mm: float = 0.0) -> Perturbed:
     """Applies perturbation ``name`` (a key of :data:`PERTURBATIONS`) to one real B-scan.
 
     Parameters
@@ -373,6 +378,9 @@ def perturb(name: str, img: np.ndarray, boundary: np.ndarray, seed: int = 0) -> 
         Delineated boundary row per column.
     seed : int
         Seed of the perturbation's random numbers (deterministic given it).
+    axial_spacing_mm : float
+        Row spacing of ``img`` in mm (0 = unknown); the result's is this over its ``row_scale``,
+        as a header written after the resampling would give it.
 
     Raises
     ------
@@ -381,7 +389,8 @@ def perturb(name: str, img: np.ndarray, boundary: np.ndarray, seed: int = 0) -> 
     """
     if name not in PERTURBATIONS:
         raise KeyError(f"name: unknown perturbation {name!r} (known: {', '.join(PERTURBATIONS)})")
-    return PERTURBATIONS[name](np.asarray(img, dtype=np.float32), np.asarray(boundary, dtype=np.float64), np.random.default_rng(seed))
+    p = PERTURBATIONS[name](np.asarray(img, dtype=np.float32), np.asarray(boundary, dtype=np.float64), np.random.default_rng(seed))
+    return replace(p, axial_spacing_mm=float(axial_spacing_mm) / p.row_scale)
 
 
 # --- synthetic non-retina cases --------------------------------------------------------------
@@ -429,7 +438,8 @@ def score_case(cases: list[Perturbed], method: str) -> dict:
     """
     errs, n_tissue, n_missing, n_gross, n_empty, n_false = [], 0, 0, 0, 0, 0
     for p in cases:
-        r = detect_surface(p.image, method, full_scale=p.full_scale)
+        opts = {"axial_spacing_mm": p.axial_spacing_mm} if method == "robust" else {}
+        r = detect_surface(p.image, method, full_scale=p.full_scale, **opts)
         off = p.offset_px * p.row_scale if method == "robust" else 0.0
         t = np.isfinite(p.truth) & ~p.no_tissue
         got = t & np.isfinite(r)
@@ -468,7 +478,7 @@ def run_study(real=None, names=None, methods=METHODS, seed: int = 0, synthetic: 
     for name in PERTURBATIONS:
         if sel is not None and name not in sel:
             continue
-        cases = [perturb(name, img, b, case_seed(name, i, seed)) for i, (_, img, b) in enumerate(real)]
+        cases = [perturb(name, img, b, case_seed(name, i, seed), dz) for i, (_, img, b, dz) in enumerate(real)]
         out[name] = {m: score_case(cases, m) for m in methods}
     for k, kind in enumerate(SYNTHETIC if synthetic else ()):
         key = "synthetic: " + kind

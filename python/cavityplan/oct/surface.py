@@ -37,9 +37,13 @@ from .denoise import (
     gaussian,
 )
 
-__all__ = ["LINEAR_CONTRAST", "METHODS", "RobustOptions", "detect_surface", "detect_surfaces", "log_compress", "speckle_contrast"]
+__all__ = ["ECHO_SPAN_MM", "LINEAR_CONTRAST", "METHODS", "RobustOptions", "detect_surface", "detect_surfaces", "log_compress", "speckle_contrast"]
 
 METHODS = ("robust", "argmax")
+
+# Depth the surface-echo search may span below the steepest rise, in mm: the default 4 rows at
+# 3.87 um per row (the nominal Spectralis row spacing; the simulator's 3.5 um rows give 4 too).
+ECHO_SPAN_MM = 4 * 0.0038716
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,10 @@ class RobustOptions:
         surface is then the echo's (sub-pixel) peak. Otherwise (a plain step into bulk tissue)
         it is the steepest rise. In log-scaled images the steepest rise of an echo lies on its
         leading tail, rows above the interface. ``echo_window = 0`` turns this off.
+    axial_spacing_mm : float
+        Row spacing of the input in mm (0 = unknown). When known, the echo window is capped at
+        :data:`ECHO_SPAN_MM` of depth: an echo's axial extent is physical, so on coarse rows
+        (a 2x axially downsampled scan) 4 rows would reach the next retinal layer's peak.
     linearize_db : float
         If > 0, the sub-pixel step and the echo test work on intensities linearised from a
         log display spanning this many dB over ``full_scale`` (0 = on the image as it is).
@@ -115,6 +123,7 @@ class RobustOptions:
     echo_window: int = 4
     echo_drop: float = 0.25
     echo_sigma_rows: float = 0.0
+    axial_spacing_mm: float = 0.0
     fixed_pattern: bool = True
     linearize_db: float = 0.0
     full_scale: float = 255.0
@@ -131,6 +140,8 @@ class RobustOptions:
             raise ValueError(f"step_weight, step_window: need 0 <= weight <= 1 and window >= 1, got {self.step_weight}, {self.step_window}")
         if self.echo_window < 0 or not 0 < self.echo_drop < 1:
             raise ValueError(f"echo_window, echo_drop: need window >= 0 and 0 < drop < 1, got {self.echo_window}, {self.echo_drop}")
+        if not (np.isfinite(self.axial_spacing_mm) and self.axial_spacing_mm >= 0):
+            raise ValueError(f"axial_spacing_mm: must be >= 0 (0 = unknown), got {self.axial_spacing_mm}")
         if self.above_margin < 0 or self.prior_bscans < 0:
             raise ValueError("above_margin, prior_bscans: must be >= 0")
         if self.intensity not in ("auto", "log", "linear"):
@@ -494,16 +505,24 @@ def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progres
         # Continuity across B-scans: redo the search pulled towards the neighbours' surfaces.
         prior = _neighbour_median(rows, opt.prior_bscans)
         rows = _refine(prep.grad, _paths(prep.base, opt, prior), prep.noise, opt.min_snr)
-    if opt.echo_window > 0:
+    window = _echo_rows(opt)
+    if window > 0:
         if opt.echo_sigma_rows > 0 and not denoised:
             echo_img = np.stack([gaussian(_linear(fill_padding(im)[0], opt), opt.echo_sigma_rows, opt.refine_sigma_cols) for im in stack])
         else:
             echo_img = prep.fine
-        rows = _echo_peak(echo_img, rows, opt.echo_window, opt.echo_drop)
+        rows = _echo_peak(echo_img, rows, window, opt.echo_drop)
     # A column that is constant in the input (registration padding at the sides, a dead
     # A-scan) has no surface, whatever the smoothing spread into it from its neighbours.
     rows[stack.max(axis=1) <= stack.min(axis=1)] = np.nan
     return rows
+
+
+def _echo_rows(opt: RobustOptions) -> int:
+    """Echo window in rows: ``opt.echo_window``, capped at :data:`ECHO_SPAN_MM` when the row spacing is known."""
+    if opt.axial_spacing_mm <= 0 or opt.echo_window <= 0:
+        return int(opt.echo_window)
+    return int(min(opt.echo_window, max(1, round(ECHO_SPAN_MM / opt.axial_spacing_mm))))
 
 
 def _echo_peak(fine: np.ndarray, edge: np.ndarray, window: int, drop: float) -> np.ndarray:
