@@ -290,3 +290,19 @@ def test_cli_simulates_a_family(tmp_path, capsys):
     assert "agar-2.5-low" in capsys.readouterr().out
     assert cli.main(["simulate", str(tmp_path / "x"), "--quick", "--family", "laser-x", "--no-progress"]) == 2
     assert "unknown family 'laser-x'" in capsys.readouterr().err
+
+
+def test_family_script_prints_the_table_and_refuses_to_overwrite(tmp_path, capsys):
+    import json
+
+    from cavityplan.experiments import families as fx
+
+    out = tmp_path / "fam.json"
+    assert fx.main(["--families", "shallow", "--models", "agar-2.5-low", "--json", str(out), "--workdir", str(tmp_path / "w")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("| family | depth (mm) | fail |") and lines[2].startswith("| shallow | 0.13-0.15 | 0/6 |")
+    runs = json.loads(out.read_text())
+    assert runs[0]["family"] == "shallow" and len(runs[0]["cavities"]) == 6 and "table1" not in runs[0]
+    assert (tmp_path / "w" / "shallow" / "dataset.json").exists()  # --workdir keeps the data
+    assert fx.main(["--families", "shallow", "--json", str(out)]) == 2
+    assert "exists; not overwriting" in capsys.readouterr().err
