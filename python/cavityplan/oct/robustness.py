@@ -431,14 +431,16 @@ SYNTHETIC = ("phantom, surface brightest", "tilted 1.2 px/col", "cavity + bright
 # --- scoring ----------------------------------------------------------------------------------
 
 
-def score_case(cases: list[Perturbed], method: str) -> dict:
+def score_case(cases: list[Perturbed], method: str, **options) -> dict:
     """Pooled errors (original rows) of ``method`` over the perturbed B-scans ``cases``.
+
+    ``options`` go to the robust detector (fields of :class:`~cavityplan.oct.surface.RobustOptions`).
 
     Returns dict(mae, p95, gross, missing, false, columns); see the module docstring.
     """
     errs, n_tissue, n_missing, n_gross, n_empty, n_false = [], 0, 0, 0, 0, 0
     for p in cases:
-        opts = {"axial_spacing_mm": p.axial_spacing_mm} if method == "robust" else {}
+        opts = {"axial_spacing_mm": p.axial_spacing_mm, **options} if method == "robust" else {}
         r = detect_surface(p.image, method, full_scale=p.full_scale, **opts)
         off = p.offset_px * p.row_scale if method == "robust" else 0.0
         t = np.isfinite(p.truth) & ~p.no_tissue
@@ -466,11 +468,12 @@ def case_seed(name: str, index: int, seed: int = 0) -> int:
     return seed + 1000 * (zlib.crc32(name.encode()) % 100_000) + index
 
 
-def run_study(real=None, names=None, methods=METHODS, seed: int = 0, synthetic: bool = True) -> dict:
+def run_study(real=None, names=None, methods=METHODS, seed: int = 0, synthetic: bool = True, options: dict | None = None) -> dict:
     """Scores every method on every perturbation (and the synthetic cases): ``{case: {method: score}}``.
 
     ``real`` is the output of :func:`load_real` (loaded from the default folder when None); B-scan
-    i of perturbation ``name`` uses seed :func:`case_seed` (name, i, seed).
+    i of perturbation ``name`` uses seed :func:`case_seed` (name, i, seed); ``options`` go to the
+    robust detector.
     """
     real = load_real() if real is None else real
     sel = None if names is None else set(names)
@@ -479,13 +482,13 @@ def run_study(real=None, names=None, methods=METHODS, seed: int = 0, synthetic: 
         if sel is not None and name not in sel:
             continue
         cases = [perturb(name, img, b, case_seed(name, i, seed), dz) for i, (_, img, b, dz) in enumerate(real)]
-        out[name] = {m: score_case(cases, m) for m in methods}
+        out[name] = {m: score_case(cases, m, **(options or {})) for m in methods}
     for k, kind in enumerate(SYNTHETIC if synthetic else ()):
         key = "synthetic: " + kind
         if sel is not None and key not in sel:
             continue
         cases = [synthetic_case(kind, seed + 77 * k + i) for i in range(3)]
-        out[key] = {m: score_case(cases, m) for m in methods}
+        out[key] = {m: score_case(cases, m, **(options or {})) for m in methods}
     return out
 
 
@@ -513,15 +516,23 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="*", default=list(METHODS))
     p.add_argument("--no-synthetic", action="store_true")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gamma", default=None, help="robust detector's display gamma: 'auto' or a number (default: its default, 1)")
     a = p.parse_args(argv)
+    options = {}
+    if a.gamma is not None:
+        try:
+            options["gamma"] = a.gamma if a.gamma == "auto" else float(a.gamma)
+        except ValueError:
+            p.error(f"--gamma: expected 'auto' or a number, got {a.gamma!r}")
     try:
         real = load_real(a.real)
     except FileNotFoundError as e:
         print(e, file=sys.stderr)
         return 2
-    res = run_study(real, a.only, a.methods, a.seed, synthetic=not a.no_synthetic)
+    res = run_study(real, a.only, a.methods, a.seed, synthetic=not a.no_synthetic, options=options)
     print(format_table(res))
-    print(f"(errors in original rows; robust + {DELINEATION_OFFSET_PX} px on real data; gross = error > {GROSS_PX:g} px or no row; {len(real)} real B-scans, seed {a.seed})")
+    extra = f", robust gamma {options['gamma']}" if options else ""
+    print(f"(errors in original rows; robust + {DELINEATION_OFFSET_PX} px on real data; gross = error > {GROSS_PX:g} px or no row; {len(real)} real B-scans, seed {a.seed}{extra})")
     return 0
 
 

@@ -37,7 +37,7 @@ from .denoise import (
     gaussian,
 )
 
-__all__ = ["ECHO_SPAN_MM", "LINEAR_CONTRAST", "METHODS", "RobustOptions", "detect_surface", "detect_surfaces", "log_compress", "speckle_contrast"]
+__all__ = ["ECHO_SPAN_MM", "GAMMA_RANGE", "LINEAR_CONTRAST", "METHODS", "RobustOptions", "detect_surface", "detect_surfaces", "display_gamma", "log_compress", "speckle_contrast"]
 
 METHODS = ("robust", "argmax")
 
@@ -100,6 +100,13 @@ class RobustOptions:
         (linear intensity or amplitude: log-compressed first, see :func:`log_compress`), or
         "auto": linear when the speckle contrast of the brightest tissue says so (see
         :func:`speckle_contrast`, threshold :data:`LINEAR_CONTRAST`).
+    gamma : "auto" or float
+        Display gamma of the input (a log display raised to this power on its 0..1 range above
+        black): the tissue-bright threshold is Otsu's on the image with it undone, so that a
+        gamma does not move the threshold into the vitreous (gamma < 1) or over a dim inner
+        retina (gamma > 1). 1 (default) uses the image as it is; "auto" estimates it from the
+        speckle (:func:`display_gamma`). Not the default: on the robustness study "auto" fixes
+        gamma 0.5 / 2 and fall-off only partly and moves several passing cases (README).
     fixed_pattern : bool
         Suppress fixed-pattern horizontal lines (reference reflections): rows that form a thin
         bright ridge in at least 90 % of the columns are replaced by interpolation from the rows
@@ -124,6 +131,7 @@ class RobustOptions:
     echo_drop: float = 0.25
     echo_sigma_rows: float = 0.0
     axial_spacing_mm: float = 0.0
+    gamma: object = 1.0
     fixed_pattern: bool = True
     linearize_db: float = 0.0
     full_scale: float = 255.0
@@ -142,6 +150,8 @@ class RobustOptions:
             raise ValueError(f"echo_window, echo_drop: need window >= 0 and 0 < drop < 1, got {self.echo_window}, {self.echo_drop}")
         if not (np.isfinite(self.axial_spacing_mm) and self.axial_spacing_mm >= 0):
             raise ValueError(f"axial_spacing_mm: must be >= 0 (0 = unknown), got {self.axial_spacing_mm}")
+        if not (self.gamma == "auto" or (isinstance(self.gamma, (int, float)) and np.isfinite(self.gamma) and self.gamma > 0)):
+            raise ValueError(f"gamma: expected 'auto' or a number > 0, got {self.gamma!r}")
         if self.above_margin < 0 or self.prior_bscans < 0:
             raise ValueError("above_margin, prior_bscans: must be >= 0")
         if self.intensity not in ("auto", "log", "linear"):
@@ -223,6 +233,88 @@ def speckle_contrast(image) -> float:
     return float(np.median(sd[sel] / (m[sel] - bg)))
 
 
+# Display gamma from speckle. In a log display multiplicative speckle is an additive spread of
+# the same size at every level; a display gamma g (v -> v**g on the 0..1 range above black)
+# scales it by g v**(g - 1), so the median difference of laterally neighbouring pixels grows with
+# the local level m as m**(1 - 1/g). Levels below 30 % of the range (where the detector's own
+# noise floor, not speckle, sets the spread) and above 90 % are left out, as are pixels at the
+# image's minimum or maximum (clipped: no spread to measure).
+GAMMA_RANGE = (1.0 / 3.0, 3.0)
+_GAMMA_LEVELS = (0.3, 0.9)
+_GAMMA_MIN_PAIRS = 1000
+
+
+def _speckle_slope(x: np.ndarray) -> float:
+    """Slope of log(median |lateral difference|) against log(level above black); NaN if too few pixels."""
+    if x.shape[0] < 2 or x.shape[1] < 2:
+        return np.nan
+    m = cv2.GaussianBlur(x, (0, 0), 3.0, borderType=cv2.BORDER_REFLECT)
+    a, b = x[:, 1:], x[:, :-1]
+    d = np.abs(a - b)
+    mm = 0.5 * (m[:, 1:] + m[:, :-1])
+    lo, hi = np.percentile(m, [0.5, 99.5])
+    xmin, xmax = x.min(), x.max()
+    sel = (mm > lo + _GAMMA_LEVELS[0] * (hi - lo)) & (mm < lo + _GAMMA_LEVELS[1] * (hi - lo))
+    sel &= (a > xmin) & (b > xmin) & (a < xmax) & (b < xmax)
+    if sel.sum() < _GAMMA_MIN_PAIRS:
+        return np.nan
+    lm = np.log(mm[sel] - lo)
+    ld = d[sel]
+    edges = np.quantile(lm, np.linspace(0.0, 1.0, 9))
+    idx = np.digitize(lm, edges[1:-1])
+    bm = np.array([np.median(lm[idx == k]) for k in range(8) if (idx == k).any()])
+    bs = np.array([np.median(ld[idx == k]) for k in range(8) if (idx == k).any()])
+    if bm.size < 3 or not (bs > 0).all() or np.ptp(bm) <= 0:
+        return np.nan
+    return float(np.polyfit(bm, np.log(bs), 1)[0])
+
+
+def display_gamma(images) -> float:
+    """Display gamma of log-display B-scan(s), estimated from how the speckle spread grows with level.
+
+    Parameters
+    ----------
+    images : ndarray, shape (rows, cols) or (n, rows, cols), or a sequence of 2-D arrays
+        Log-display B-scans (lightly smoothed ones give steadier figures; the detector passes its
+        cost image).
+
+    Returns
+    -------
+    float
+        The median over the B-scans of 1 / (1 - slope), clipped to :data:`GAMMA_RANGE`; 1.0 when
+        no B-scan has enough unclipped mid-level pixels to tell. About 1 for a plain log display
+        (0.92-1.87 on the 18 real B-scans as stored, 0.84-2.72 on the detector's smoothed copies),
+        about doubled or halved by a gamma of 2 or 0.5.
+    """
+    imgs = [np.asarray(images, dtype=np.float64)] if np.ndim(images) == 2 else [np.asarray(im, dtype=np.float64) for im in images]
+    slopes = np.array([_speckle_slope(im) for im in imgs])
+    slopes = slopes[np.isfinite(slopes)]
+    if slopes.size == 0:
+        return 1.0
+    s = float(np.median(slopes))
+    lo, hi = GAMMA_RANGE
+    return hi if s >= 1.0 - 1.0 / hi else float(np.clip(1.0 / (1.0 - s), lo, hi))
+
+
+def _bright_threshold(sm: np.ndarray, pad: np.ndarray, gamma: float) -> np.ndarray:
+    """Otsu's tissue-bright threshold of each image with the display gamma undone, in image units."""
+    if gamma == 1.0:
+        return _otsu_batch(sm, pad)
+    out = np.empty(sm.shape[0], dtype=np.float32)
+    for i in range(sm.shape[0]):
+        img = sm[i, pad[i] :]
+        if img.size == 0:
+            out[i] = np.inf
+            continue
+        lo, hi = float(img.min()), float(img.max())
+        if hi <= lo:
+            out[i] = hi
+            continue
+        u = ((img[::2, ::2] - lo) / (hi - lo)) ** (1.0 / gamma)
+        out[i] = lo + (hi - lo) * _otsu(u) ** gamma
+    return out
+
+
 def log_compress(stack: np.ndarray) -> tuple[np.ndarray, float]:
     """Linear intensities -> a log display: 10 log10(max(x - black, 0) + floor), scaled to 0..255.
 
@@ -274,26 +366,28 @@ def _otsu_batch(s: np.ndarray, valid_from: np.ndarray) -> np.ndarray:
     b = s.shape[0]
     out = np.empty(b, dtype=np.float32)
     for i in range(b):
-        img = s[i, valid_from[i] :: 2, ::2]  # a subsample is plenty for a histogram
-        if img.size == 0:
-            out[i] = np.inf
-            continue
-        lo, hi = float(img.min()), float(img.max())
-        if hi <= lo:
-            out[i] = hi
-            continue
-        q = ((img - lo) * (255.0 / (hi - lo))).astype(np.int32).ravel()
-        hist = np.bincount(q, minlength=256)[:256].astype(np.float64)
-        p = hist / hist.sum()
-        levels = np.arange(256, dtype=np.float64)
-        w0 = np.cumsum(p)
-        m0 = np.cumsum(p * levels)
-        w1 = 1.0 - w0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            between = (m0[-1] * w0 - m0) ** 2 / (w0 * w1)
-        between[~np.isfinite(between)] = -1.0
-        out[i] = lo + (int(np.argmax(between)) + 1) * (hi - lo) / 255.0
+        out[i] = _otsu(s[i, valid_from[i] :: 2, ::2])  # a subsample is plenty for a histogram
     return out
+
+
+def _otsu(img: np.ndarray) -> float:
+    """Otsu's threshold of the values of img (256 bins over their range; inf when empty)."""
+    if img.size == 0:
+        return np.inf
+    lo, hi = float(img.min()), float(img.max())
+    if hi <= lo:
+        return hi
+    q = ((img - lo) * (255.0 / (hi - lo))).astype(np.int32).ravel()
+    hist = np.bincount(q, minlength=256)[:256].astype(np.float64)
+    p = hist / hist.sum()
+    levels = np.arange(256, dtype=np.float64)
+    w0 = np.cumsum(p)
+    m0 = np.cumsum(p * levels)
+    w1 = 1.0 - w0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (m0[-1] * w0 - m0) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1.0
+    return lo + (int(np.argmax(between)) + 1) * (hi - lo) / 255.0
 
 
 def _mad_noise(img: np.ndarray) -> np.ndarray:
@@ -440,7 +534,8 @@ def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared
     sm, fine, pad = _smooth(stack, opt, denoised)
     # (at least one noise unit: min_snr = 0 must not make the normalisers' floor 0)
     floor = (3.0 * max(opt.min_snr, 1.0 / 3.0) * _mad_noise(sm)).astype(np.float32)
-    thr = _otsu_batch(sm, pad) if opt.above_weight > 0 else np.full(sm.shape[0], np.inf, np.float32)
+    gamma = 1.0 if opt.gamma == "auto" else float(opt.gamma)  # _robust_stack resolves "auto"
+    thr = _bright_threshold(sm, pad, gamma) if opt.above_weight > 0 else np.full(sm.shape[0], np.inf, np.float32)
     # The cost image (see cavityplan/src/surface.rs, surface_cost): normalised fine gradient and
     # coarse step contrast, tissue-bright pixels above, padding rows.
     base = _core.surface_cost_stack(
@@ -499,6 +594,11 @@ def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progres
         # weak first boundary then fails the noise test in 23 % of the columns.)
         stack, _span_db = log_compress(stack)
         opt = replace(opt, full_scale=255.0)
+    if opt.gamma == "auto":
+        # One gamma per stack (a property of the export), from up to 8 evenly spaced B-scans.
+        idx = np.unique(np.linspace(0, stack.shape[0] - 1, min(8, stack.shape[0])).round().astype(np.int64))
+        sm, _, pad = _smooth(stack[idx], opt, denoised)
+        opt = replace(opt, gamma=display_gamma([sm[k, pad[k] :] for k in range(len(idx))]))
     prep = _prepare_progress(stack, opt, denoised, progress)
     rows = _refine(prep.grad, _paths(prep.base, opt), prep.noise, opt.min_snr)
     if stack.shape[0] > 1 and opt.prior_weight > 0 and opt.prior_bscans > 0:
