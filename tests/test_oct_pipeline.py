@@ -89,27 +89,6 @@ def test_manual_roi(synth):
     np.testing.assert_array_equal(rec.cavity_mask, (xx - cx) ** 2 + (yy - cy) ** 2 <= 0.04)
 
 
-def test_header_row_spacing_reaches_the_detector(synth, monkeypatch):
-    # reconstruct hands the scan's axial spacing to the robust detector (it caps the echo
-    # window at a physical depth) unless the caller chose one; argmax takes no such option.
-    import cavityplan.oct.pipeline as pipeline
-
-    d, folder = synth
-    seen = []
-    real = pipeline.detect_surfaces
-
-    def spy(images, method, **kw):
-        seen.append((method, kw.get("axial_spacing_mm")))
-        return real(images, method, **kw)
-
-    monkeypatch.setattr(pipeline, "detect_surfaces", spy)
-    spacing = read_scan(folder).meta.axial_spacing_mm
-    reconstruct(folder)
-    reconstruct(folder, detect_options={"axial_spacing_mm": 0.0})
-    reconstruct(folder, method="argmax")
-    assert seen == [("robust", spacing), ("robust", 0.0), ("argmax", None)]
-
-
 def test_save_outputs_and_never_overwrite(synth, tmp_path):
     d, folder = synth
     rec = reconstruct(folder)

@@ -25,7 +25,7 @@ from .io import (
     write_scan,
 )
 from .pipeline import Reconstruction, reconstruct
-from .surface import METHODS, RobustOptions, detect_surface, detect_surfaces, display_gamma
+from .surface import METHODS, RobustOptions, detect_surface, detect_surfaces
 
 __all__ = [
     "METHODS",
@@ -42,7 +42,6 @@ __all__ = [
     "clean_height_map",
     "detect_surface",
     "detect_surfaces",
-    "display_gamma",
     "fill_padding",
     "fit_pre_surface",
     "gaussian",

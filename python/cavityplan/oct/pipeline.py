@@ -251,11 +251,7 @@ def reconstruct(
     m = scan.meta
     t1 = time.perf_counter()
     try:
-        opts = dict(detect_options or {})
-        if method == "robust":
-            # The header's row spacing caps the surface-echo window at its physical depth.
-            opts.setdefault("axial_spacing_mm", m.axial_spacing_mm)
-        rows = detect_surfaces(scan.images, method, full_scale=m.full_scale, progress=progress, **opts)
+        rows = detect_surfaces(scan.images, method, full_scale=m.full_scale, progress=progress, **(detect_options or {}))
     except ValueError as e:
         if scan.path is not None and str(e).startswith("images:"):  # bad pixels: name the scan
             raise ValueError(f"{scan.path}: {e}") from e
