@@ -25,7 +25,7 @@ from .io import (
     write_scan,
 )
 from .pipeline import Reconstruction, reconstruct
-from .surface import METHODS, RobustOptions, detect_surface, detect_surfaces
+from .surface import METHODS, RobustOptions, detect_surface, detect_surfaces, display_gamma
 
 __all__ = [
     "METHODS",
@@ -42,6 +42,7 @@ __all__ = [
     "clean_height_map",
     "detect_surface",
     "detect_surfaces",
+    "display_gamma",
     "fill_padding",
     "fit_pre_surface",
     "gaussian",
