@@ -25,7 +25,8 @@ For one reconstructed cavity with a known unit incident vector v_c:
    along the axis p_c sits; lifting it to the surface makes p_c a valid
    ablation centre for the planner and for :func:`cavityplan.predict_cavity`.
 4. Optionally (``roi_radius``) the tuples are drawn from every reconstructed point
-   within that distance of the beam axis (cavity and undisturbed surroundings),
+   within that distance of the beam axis (cavity and undisturbed surroundings;
+   ``"auto"``: a multiple of the measured crater radius, see :func:`process_cavity`),
    so that the fitted network learns d ~ 0 at the edge of the volumetric ROI; their
    depths are signed (a raised rim is negative, as in the measured field).
 5. **s per point** from the core forward kinematics
@@ -294,6 +295,73 @@ def top_fraction_center(points, depths, direction, plane_point, *, fraction: flo
     return proj.mean(axis=0)
 
 
+# ------------------------------------------------------------------ tuple radius
+
+#: Fallback and floor of the automatic tuple radius (mm): the paper's volumetric ROI.
+ROI_RADIUS_FLOOR = 1.0
+#: Automatic tuple radius = this multiple of the measured crater radius.
+ROI_RADIUS_FACTOR = 1.5
+#: Radial bin width (mm) of the depth profile that locates the crater's end.
+_PROFILE_BIN = 0.05
+#: Fewest points a profile bin needs to count.
+_PROFILE_MIN_POINTS = 5
+
+
+def field_radius(s, points, center, direction, *, sectors: int = 64) -> float:
+    """Radius (mm) of the largest disk about the beam axis that the scan covers.
+
+    The points are split into ``sectors`` angular sectors about the axis (on the laser
+    plane); the scanned field reaches ``max s`` in each, which for a convex field is at
+    most ``1 / cos(pi / sectors)`` beyond the field's edge across the sector; the covered
+    disk is the smallest reach times ``cos(pi / sectors)`` (0 if a sector is empty).
+    """
+    v = np.asarray(direction, float)
+    u, w = _plane_frame(v)
+    q = np.asarray(points, float) - np.asarray(center, float)
+    ang = np.arctan2(q @ w, q @ u)
+    k = np.minimum(((ang + np.pi) / (2 * np.pi) * sectors).astype(int), sectors - 1)
+    reach = np.zeros(sectors)
+    np.maximum.at(reach, k, np.asarray(s, float))
+    return float(reach.min() * math.cos(math.pi / sectors))
+
+
+def crater_radius(s, depth, noise: float) -> float | None:
+    """Distance (mm) from the beam axis where the crater's radial depth profile falls into the noise.
+
+    The signed depths of all points are binned in s (0.05 mm bins, >= 5 points each);
+    the crater ends at the outer edge of the last bin, going out from the axis, whose
+    median depth is above ``max(3 noise, 0.02 d_max)`` before the first bin that is not
+    (bins too sparse to count are skipped). None when the profile cannot say: no point,
+    no bin above the threshold, or no bin below it inside the points' reach.
+    """
+    s = np.asarray(s, float)
+    d = np.asarray(depth, float)
+    if s.size == 0:
+        return None
+    nb = int(math.ceil(s.max() / _PROFILE_BIN)) + 1
+    k = np.minimum((s / _PROFILE_BIN).astype(int), nb - 1)
+    order = np.argsort(k, kind="stable")
+    ks, ds = k[order], d[order]
+    edges = np.searchsorted(ks, np.arange(nb + 1))
+    med = np.full(nb, np.nan)
+    for b in range(nb):
+        if edges[b + 1] - edges[b] >= _PROFILE_MIN_POINTS:
+            med[b] = np.median(ds[edges[b] : edges[b + 1]])
+    good = np.isfinite(med)
+    if not good.any():
+        return None
+    thr = max(3.0 * noise, 0.02 * float(np.nanmax(med)))
+    above = good & (med > thr)
+    if not above.any():
+        return None
+    first = int(np.argmax(above))
+    below = np.flatnonzero(good & ~above & (np.arange(nb) > first))
+    if below.size == 0:
+        return None
+    last_above = np.flatnonzero(above[: below[0]])[-1]
+    return float((last_above + 1) * _PROFILE_BIN)
+
+
 # ------------------------------------------------------------------ one cavity
 
 
@@ -325,6 +393,8 @@ class ProcessedCavity:
     depth: np.ndarray
     s: np.ndarray
     sample: np.ndarray
+    #: The tuple radius used (mm; None without ``roi_radius``): ``"auto"`` resolved.
+    roi_radius: float | None = None
 
     @property
     def s_sample(self) -> np.ndarray:
@@ -345,7 +415,7 @@ def process_cavity(
     surface: str = "plane",
     top_fraction: float = TOP_FRACTION,
     center=None,
-    roi_radius: float | None = None,
+    roi_radius: float | str | None = None,
     signed: bool = True,
 ) -> ProcessedCavity:
     """Runs spec section 6 on one cavity.
@@ -369,12 +439,27 @@ def process_cavity(
         Share of the deepest points that locate the laser centre.
     center : array_like (3,), optional
         A known laser centre; skips the top-15 % estimate (it is still lifted to the surface).
-    roi_radius : float, optional
+    roi_radius : float or "auto", optional
         When given, the tuples come from every point (cavity and surroundings) within
         this distance (mm) of the beam axis through the estimated centre, not from the
         segmented cavity alone: the network then also sees the undisturbed surface
         (d ~ 0) at the edge of the volumetric ROI instead of extrapolating there. The
         centre is still estimated from the cavity points only.
+
+        ``"auto"``: ``max(1 mm, min(1.5 r_c, r_field))``, where r_c is the measured crater
+        radius (:func:`crater_radius`: where the radial median depth profile of all points
+        falls to 3 x the local surface's RMS residual, or 2 % of the deepest bin) and
+        r_field the largest disk about the axis the scan covers (:func:`field_radius`);
+        1 mm when r_c cannot be measured. Why: a fixed 1 mm truncates craters wider
+        than 2 mm (the ``deep`` family reaches 2.5 mm), so the fit never sees where
+        they end and extrapolates the tail; the tuples must reach past the crater's
+        edge into undisturbed surface. The factor 1.5 leaves a band of d ~ 0 half a
+        crater radius wide beyond the measured edge, which is also where a smooth
+        tail sinks below the noise (the measured r_c underestimates the true end).
+        The 1 mm floor keeps the paper's volumetric ROI (Table I scores inside it),
+        so cavities no wider than ~1.3 mm get exactly the fixed-1 mm tuples; the
+        field cap keeps the disk inside the scan (beyond it points are missing in
+        some directions, which would bias the sample towards one side).
     signed : bool
         With ``roi_radius``: keep the sign of the depth of cut of the surrounding points
         (negative on a raised recast rim or berm, as in the measured field that Table I
@@ -416,10 +501,15 @@ def process_cavity(
     p_c = surf.lift(m, v)
     s = predict_cavity(pts, p_c, v, _AXIS_MODEL).s
     if roi_radius is not None:
-        if not (np.isfinite(roi_radius) and roi_radius > 0):
-            raise ValueError(f"roi_radius: expected a value > 0 mm, got {roi_radius!r}")
         sur = as_float_array("surround_points", surround_points, ndim=2, shape=(None, 3))
         s_sur = predict_cavity(sur, p_c, v, _AXIS_MODEL).s
+        if isinstance(roi_radius, str):
+            if roi_radius != "auto":
+                raise ValueError(f"roi_radius: expected a value > 0 mm or 'auto', got {roi_radius!r}")
+            roi_radius = auto_roi_radius(pts, sur, s, s_sur, surf, p_c, v)
+        elif not (isinstance(roi_radius, (int, float, np.integer, np.floating)) and np.isfinite(roi_radius) and roi_radius > 0):
+            raise ValueError(f"roi_radius: expected a value > 0 mm or 'auto', got {roi_radius!r}")
+        roi_radius = float(roi_radius)
         keep_c, keep_s = s <= roi_radius, s_sur <= roi_radius
         pts = np.concatenate([pts[keep_c], sur[keep_s]])
         s = np.concatenate([s[keep_c], s_sur[keep_s]])
@@ -429,7 +519,24 @@ def process_cavity(
             raise ValueError(f"roi_radius: only {pts.shape[0]} points within {roi_radius} mm of the beam axis; need {n_samples}")
     rng = np.random.default_rng(seed)
     sample = np.sort(rng.choice(pts.shape[0], size=n_samples, replace=False))
-    return ProcessedCavity(surface=surf, direction=v, center=p_c, points=pts, depth=depth, s=s, sample=sample)
+    return ProcessedCavity(surface=surf, direction=v, center=p_c, points=pts, depth=depth, s=s, sample=sample, roi_radius=roi_radius)
+
+
+def auto_roi_radius(cavity_points, surround_points, s_cavity, s_surround, surface: LocalSurface, center, direction) -> float:
+    """The ``roi_radius="auto"`` rule of :func:`process_cavity` (mm; see there for why).
+
+    ``max(ROI_RADIUS_FLOOR, min(ROI_RADIUS_FACTOR * r_c, r_field))`` with r_c from
+    :func:`crater_radius` on the signed depths of all points (noise: the local surface's
+    RMS residual) and r_field from :func:`field_radius`; ``ROI_RADIUS_FLOOR`` (1 mm)
+    when r_c cannot be measured.
+    """
+    pts = np.concatenate([cavity_points, surround_points])
+    s = np.concatenate([s_cavity, s_surround])
+    r_c = crater_radius(s, surface.ray_parameter(pts, direction), surface.rms)
+    if r_c is None:
+        return ROI_RADIUS_FLOOR
+    r_field = field_radius(s, pts, center, direction)
+    return float(max(ROI_RADIUS_FLOOR, min(ROI_RADIUS_FACTOR * r_c, r_field)))
 
 
 # ------------------------------------------------------------------ dataset of tuples

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["cavity_diagnostics", "family_markdown", "run_family", "run_families"]
+__all__ = ["cavity_diagnostics", "family_markdown", "run_family", "run_families", "true_crater_extent"]
 
 
 def _angle_deg(a, b) -> float:
@@ -107,6 +107,18 @@ def _true_tuples(truth, roi_radius: float):
     return s[keep], d[keep]
 
 
+def true_crater_extent(truth, fraction: float = 0.02) -> float:
+    """Largest distance (mm) from the true beam axis of a depth-map node cut deeper than ``fraction`` of the maximum depth."""
+    p = truth.pre_points()
+    v = np.asarray(truth.incident_vector, float)
+    v = v / np.linalg.norm(v)
+    w = p - np.asarray(truth.center, float)
+    s = np.linalg.norm(w - np.outer(w @ v, v), axis=1)
+    d = truth.depth_map.ravel()
+    cut = d > fraction * d.max()
+    return float(s[cut].max()) if cut.any() else 0.0
+
+
 def run_family(
     family: str,
     workdir,
@@ -117,6 +129,7 @@ def run_family(
     surface: str = "auto",
     restarts: int = 3,
     keep: bool = False,
+    roi_radius="auto",
 ) -> dict:
     """Simulates one family's dataset and runs and scores the whole pipeline on it.
 
@@ -139,6 +152,9 @@ def run_family(
         Seeded restarts of the H = 1 fit.
     keep : bool
         Keep the simulated dataset (else it is deleted after scoring).
+    roi_radius : float or "auto"
+        Tuple radius of the section-6 processing (mm; default ``"auto"``, the pipeline's
+        default: see :func:`cavityplan.dataset.process_cavity`).
 
     Returns
     -------
@@ -176,7 +192,7 @@ def run_family(
             rec.extra["cavity_mask"] = (r.cavity_mask, r.x, r.y, scan.meta.axial_spacing_mm)
             rec.processed = process_cavity(
                 r.cavity_points, r.surround_points, rec.incident_vector, seed=(seed, order.index(c.model), int(c.index)),
-                surface=surface, roi_radius=ROI_RADIUS,
+                surface=surface, roi_radius=roi_radius,
             )  # fmt: skip
             ds.add(c.model, int(c.index), rec.processed)
         except (ValueError, FileNotFoundError, OSError) as exc:
@@ -194,6 +210,12 @@ def run_family(
                 s_t, d_t = _true_tuples(tr, ROI_RADIUS)
                 r_ = fits[rec.model][1](s_t) - d_t
                 row["rmse_truth_mm"] = float(np.sqrt(np.mean(r_ * r_)))
+                # The same over the whole true crater (and as far again beyond its 2 % edge, into d ~ 0).
+                s_w, d_w = _true_tuples(tr, 1.5 * true_crater_extent(tr))
+                r_ = fits[rec.model][1](s_w) - d_w
+                row["rmse_truth_wide_mm"] = float(np.sqrt(np.mean(r_ * r_)))
+            row["roi_radius_mm"] = rec.processed.roi_radius
+            row["true_extent_mm"] = true_crater_extent(tr)
         cav_rows.append(row)
     tests = [t for m in result["models"] for t in m["test_cavities"]]
     ok = [r for r in cav_rows if r.get("error") is None]
@@ -222,6 +244,9 @@ def run_family(
         "plane_offset_mm_max_abs": worst("plane_offset_mm", absolute=True),
         "rmse_mm": float(np.mean(reg)) if reg else None,
         "rmse_truth_mm": mean("rmse_truth_mm"),
+        "rmse_truth_wide_mm": mean("rmse_truth_wide_mm"),
+        "roi_radius_mm": [worst("roi_radius_mm", fn=min), worst("roi_radius_mm")],
+        "true_extent_mm": [worst("true_extent_mm", fn=min), worst("true_extent_mm")],
         "dice": float(np.mean([t["dice"] for t in tests])) if tests else None,
         "dice_min": float(min(t["dice"] for t in tests)) if tests else None,
         "dice_truth": float(np.mean([t["truth"]["prediction"]["dice"] for t in tests if "truth" in t])) if tests else None,
@@ -263,13 +288,19 @@ def _f(x, fmt):
     return "-" if x is None else format(x, fmt)
 
 
+def _rng(pair):
+    lo, hi = pair
+    return "-" if lo is None else f"{lo:.2f}-{hi:.2f}"
+
+
 def family_markdown(runs: list[dict]) -> str:
     """The per-family table (Markdown): stage errors against the truth and Table-I figures."""
     lines = [
         "| family | depth (mm) | fail | ROI IoU mean / min | centre err mean / max (mm) | normal err mean / max (deg) "
         "| plane gap mean / max (mm) | H1 RMSE (mm) | RMSE vs truth (mm) | dice vs measured mean / min (%) "
-        "| dice vs truth mean / min (%) | recon dice vs truth (%) |",
-        "|" + "---|" * 12,
+        "| dice vs truth mean / min (%) | recon dice vs truth (%) | tuple radius (mm) | true extent (mm) "
+        "| RMSE vs truth, whole crater (mm) |",
+        "|" + "---|" * 15,
     ]
     for r in runs:
         s = r["summary"]
@@ -289,6 +320,9 @@ def family_markdown(runs: list[dict]) -> str:
                 f"{pct(s['dice'])} / {pct(s['dice_min'])}",
                 f"{pct(s['dice_truth'])} / {pct(s['dice_truth_min'])}",
                 pct(s["recon_dice"]),
+                _rng(s["roi_radius_mm"]),
+                _rng(s["true_extent_mm"]),
+                _f(s["rmse_truth_wide_mm"], ".3f"),
             ]) + " |"
         )  # fmt: skip
     return "\n".join(lines) + "\n"
@@ -303,17 +337,22 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--full", action="store_true", help="full-resolution scans instead of the quick set's small volumes")
     p.add_argument("--surface", choices=["auto", "plane", "quadric"], default="auto", help="local surface of the processing (default auto, as reproduce)")
+    p.add_argument("--roi-radius", default="auto", help="tuple radius: 'auto' (default) or a value in mm")
     p.add_argument("--json", metavar="FILE", help="also write every figure to FILE (not overwritten)")
     p.add_argument("--workdir", metavar="DIR", help="simulate into DIR (kept) instead of a temporary folder")
     a = p.parse_args(argv)
     if a.json and Path(a.json).exists():
         print(f"{a.json}: exists; not overwriting", file=sys.stderr)
         return 2
+    try:
+        roi = a.roi_radius if a.roi_radius == "auto" else float(a.roi_radius)
+    except ValueError:
+        p.error(f"--roi-radius: expected 'auto' or a value in mm, got {a.roi_radius!r}")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     runs = []
     names = a.families or list(FAMILIES)
     for f in names:
-        kw = dict(models=a.models, seed=a.seed, quick=not a.full, surface=a.surface)
+        kw = dict(models=a.models, seed=a.seed, quick=not a.full, surface=a.surface, roi_radius=roi)
         if a.workdir:
             r = run_family(f, a.workdir, keep=True, **kw)
         else:

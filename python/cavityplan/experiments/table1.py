@@ -79,7 +79,7 @@ def process_dataset(
     seed: int = 0,
     method: str = "robust",
     surface: str = "auto",
-    roi_radius: float | None = ROI_RADIUS,
+    roi_radius: float | str | None = "auto",
     progress: bool = True,
     reconstruct_options=None,
 ) -> tuple[CavityDataset, list[CavityRecord]]:
@@ -101,9 +101,11 @@ def process_dataset(
         segmentation's pre-surface follows it (``"auto"`` / ``"plane"`` / ``"quadratic"``)
         unless ``reconstruct_options`` names one. ``"auto"`` (default) is the spec's plane
         except where the surround is measurably curved.
-    roi_radius : float or None
-        Tuples from every point within this distance of the beam axis (default: the
-        1 mm volumetric ROI); None = the segmented cavity points only.
+    roi_radius : float, "auto" or None
+        Tuples from every point within this distance (mm) of the beam axis (default
+        ``"auto"``: 1.5 x the measured crater radius, at least the 1 mm volumetric ROI,
+        at most the scanned field; see :func:`cavityplan.dataset.process_cavity`);
+        None = the segmented cavity points only.
 
     Raises
     ------
