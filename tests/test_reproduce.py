@@ -71,3 +71,14 @@ def test_quick_reproduce_end_to_end(tmp_path):
         reproduce(out, quick=True, progress=False)
     again = reproduce(out, quick=True, overwrite=True, progress=False, table2=False, figures=False)
     assert again["table1_summary"] == rec["table1_summary"]
+
+
+def test_cli_roi_radius_argument():
+    import argparse
+
+    from cavityplan.cli import _radius
+
+    assert _radius("auto") == "auto" and _radius("1.25") == 1.25
+    for bad in ("-1", "0", "inf", "nan", "wide"):
+        with pytest.raises(argparse.ArgumentTypeError, match="radius"):
+            _radius(bad)

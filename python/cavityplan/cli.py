@@ -24,6 +24,19 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _radius(text: str):
+    """--roi-radius: "auto" or a positive number of mm."""
+    if text == "auto":
+        return text
+    try:
+        r = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a radius in mm or 'auto', got {text!r}") from None
+    if not (r > 0 and r < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a radius > 0 mm, got {text!r}")
+    return r
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     """Simulate (unless --data), reconstruct, fit, Table I, Table II, figures."""
     from .experiments.reproduce import print_summary, reproduce
@@ -39,6 +52,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         robust_fit=args.robust_fit,
         surface=args.surface,
+        roi_radius=args.roi_radius,
     )
     print_summary(record, args.out)
     return 0
@@ -125,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--seed", type=int, default=0, help="seed of the simulation, sampling, fits and planner protocol")
     rp.add_argument("--method", choices=["robust", "argmax"], default="robust", help="OCT surface detector: robust (default) or argmax (the paper's)")
     rp.add_argument("--surface", choices=["auto", "plane", "quadric"], default="auto", help="local pre-surface for the depths: auto (default: the spec's plane unless the surround is measurably curved), plane, or quadric")
+    rp.add_argument("--roi-radius", type=_radius, default=1.0, metavar="MM|auto", help="radius about the beam axis of the training tuples: mm (default 1, Table I's scoring ROI) or auto (follows the crater; better beyond 1 mm)")
     rp.add_argument("--robust-fit", action="store_true", help="trimmed refit against failed reconstructions (not the paper's fit)")
     rp.add_argument("--no-table2", action="store_true", help="skip the planner experiment")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")

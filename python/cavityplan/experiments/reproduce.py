@@ -91,6 +91,7 @@ def reproduce(
     progress: bool = True,
     robust_fit: bool = False,
     surface: str = "auto",
+    roi_radius: float | str = 1.0,
 ) -> dict:
     """Runs the whole experiment; see the module docstring for what lands in ``out``.
 
@@ -116,6 +117,10 @@ def reproduce(
         quadratic pre-surface); ``"auto"`` (default) takes the quadric only where the
         surround is measurably curved (:func:`cavityplan.dataset.fit_local_surface`), so
         planar phantoms get the spec's plane.
+    roi_radius : float or "auto"
+        Radius (mm) about the beam axis of the training tuples (default 1 mm, Table I's
+        scoring ROI; ``"auto"`` follows the crater: see
+        :func:`cavityplan.experiments.table1.process_dataset`).
     robust_fit : bool
         Fit with the trimmed refit (:func:`cavityplan.fitting.fit_depth_model`, ``robust``)
         instead of the paper's plain Levenberg-Marquardt fit.
@@ -172,7 +177,7 @@ def reproduce(
 
     t = time.perf_counter()
     opts = None
-    ds, records = process_dataset(data, seed=seed, method=method, surface=surface, progress=progress, reconstruct_options=opts)
+    ds, records = process_dataset(data, seed=seed, method=method, surface=surface, roi_radius=roi_radius, progress=progress, reconstruct_options=opts)
     ds.save_csv(out / "tuples.csv")
     timings["reconstruct_and_process_s"] = time.perf_counter() - t
 

@@ -79,7 +79,7 @@ def process_dataset(
     seed: int = 0,
     method: str = "robust",
     surface: str = "auto",
-    roi_radius: float | str | None = "auto",
+    roi_radius: float | str | None = 1.0,
     progress: bool = True,
     reconstruct_options=None,
 ) -> tuple[CavityDataset, list[CavityRecord]]:
@@ -102,10 +102,12 @@ def process_dataset(
         unless ``reconstruct_options`` names one. ``"auto"`` (default) is the spec's plane
         except where the surround is measurably curved.
     roi_radius : float, "auto" or None
-        Tuples from every point within this distance (mm) of the beam axis (default
-        ``"auto"``: 1.5 x the measured crater radius, at least the 1 mm volumetric ROI,
-        at most the scanned field; see :func:`cavityplan.dataset.process_cavity`);
-        None = the segmented cavity points only.
+        Tuples from every point within this distance (mm) of the beam axis. Default 1 mm,
+        the radius of the volumetric ROI that Table I scores (spec section 7): wider tuples
+        make an H = 1 fit bend to the crater's tail and cost 0.4-0.8 dice points inside it.
+        ``"auto"``: 1.5 x the measured crater radius, at least 1 mm, at most the scanned
+        field (:func:`cavityplan.dataset.process_cavity`): 2-5x closer to the truth over the
+        whole crater, for predictions beyond 1 mm. None = the segmented cavity points only.
 
     Raises
     ------
