@@ -36,32 +36,15 @@ from scipy.optimize import least_squares, minimize  # noqa: E402
 import cavityplan  # noqa: E402
 from cavityplan.experiments import table2 as t2  # noqa: E402
 from cavityplan.planning import default_bounds  # noqa: E402
+from bench_kinematics import numpy_fk_jac  # noqa: E402  (same folder: run as a script)
 
 TOL = t2.SUCCESS_TOL
 
 
 def np_fk_jac(model, pre, x):
-    """Vectorised numpy FK, residual Jacobian (M*3, 6) of spec sections 1-3 (peer side)."""
-    smin, smax = model.s_range
-    dmin, dmax = model.d_range
-    c, v = x[:3], x[3:]
-    vv = v @ v
-    a = pre - c
-    t = (a @ v) / vv
-    e = a - t[:, None] * v
-    s = np.sqrt(np.einsum("ij,ij->i", e, e))
-    xs = (s - smin) * (2.0 / (smax - smin)) - 1.0
-    th = np.tanh(np.multiply.outer(xs, model.w1) + model.b1)
-    d = ((th @ model.w2 + model.b2) + 1.0) * 0.5 * (dmax - dmin) + dmin
-    fp = ((1.0 - th * th) @ (model.w2 * model.w1)) * (dmax - dmin) / (smax - smin)
-    q = pre + d[:, None] * v
-    with np.errstate(invalid="ignore", divide="ignore"):
-        eh = np.where(s[:, None] > 1e-12, e / s[:, None], 0.0)
-    g = -fp[:, None] * np.hstack([eh, t[:, None] * eh])  # (M, 6)
-    jac = v[None, :, None] * g[:, None, :]
-    jac[:, 0, 3] += d
-    jac[:, 1, 4] += d
-    jac[:, 2, 5] += d
+    """Vectorised numpy FK and residual Jacobian (M*3, 6) of spec sections 1-3 (peer side):
+    the numpy peer of ``bench_kinematics``, reshaped for least squares."""
+    q, _, _, jac = numpy_fk_jac(model, pre, x[:3], x[3:])
     return q, jac.reshape(-1, 6)
 
 
