@@ -31,12 +31,12 @@ import time  # noqa: E402
 import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
+from bench_kinematics import numpy_fk_jac  # noqa: E402  (same folder: run as a script)
 from scipy.optimize import least_squares, minimize  # noqa: E402
 
 import cavityplan  # noqa: E402
 from cavityplan.experiments import table2 as t2  # noqa: E402
 from cavityplan.planning import default_bounds  # noqa: E402
-from bench_kinematics import numpy_fk_jac  # noqa: E402  (same folder: run as a script)
 
 TOL = t2.SUCCESS_TOL
 
