@@ -1,6 +1,6 @@
 """Display-gamma estimate (`display_gamma`) and the gamma-undone tissue-bright threshold.
 
-Figures: ``python -m cavityplan.oct.robustness --gamma auto`` (README, "Robustness of the surface
+Figures: ``python -m cavityplan.oct.robustness --gamma auto`` (docs/studies/oct.md, "Robustness of the surface
 detector"): with ``gamma="auto"`` gamma 0.5 / gamma 2 / fall-off 15 dB measured 1.93 / 2.08 /
 1.63 px pooled MAE (default gamma 1: 6.99 / 10.92 / 3.95), unperturbed 1.08 px.
 """

@@ -15,7 +15,7 @@ from cavityplan.oct.evaluate import find_real_oct, score_real
 ROOT = find_real_oct(Path(__file__).resolve().parent)
 pytestmark = pytest.mark.skipif(ROOT is None, reason="real OCT data not found at <repo>/../shared/data/real-oct")
 
-# Achieved when this test was written (README table): robust 1.088 px pooled (rows + 0.8 px
+# Achieved when this test was written (docs/studies/oct.md): robust 1.088 px pooled (rows + 0.8 px
 # delineation convention), 86.8 % of columns within 2 px; argmax 50.78 px.
 ROBUST_MAE_PX = 1.088
 MARGIN_PX = 0.15

@@ -1,6 +1,6 @@
 """Robustness of the surface detector to realistic perturbations of the 18 real B-scans.
 
-Figures: ``python -m cavityplan.oct.robustness`` (README, "Robustness of the surface detector").
+Figures: ``python -m cavityplan.oct.robustness`` (docs/studies/oct.md, "Robustness of the surface detector").
 
 Tolerance, from the measured figures: unperturbed, the robust detector scores a pooled MAE of
 1.09 px with 3.0 % gross columns (error > 5 px or no row). Perturbations that keep the image's
@@ -50,7 +50,7 @@ def real():
 def _param(name):
     marks = [needs_real]
     if name in KNOWN_FAILURES:
-        marks.append(pytest.mark.xfail(strict=True, reason="known failure, see README robustness table"))
+        marks.append(pytest.mark.xfail(strict=True, reason="known failure, see docs/studies/oct.md robustness table"))
     return pytest.param(name, marks=marks, id=name)
 
 
@@ -201,7 +201,7 @@ def test_speckle_contrast_tells_linear_from_log(rng):
 
 def test_linear_input_is_detected_and_scored_like_its_display(rng):
     """Linear intensities of a B-scan give (nearly) the rows of its log display (on the real
-    B-scans, without the compression the robust detector takes the RPE: README table)."""
+    B-scans, without the compression the robust detector takes the RPE: docs/studies/oct.md)."""
     from cavityplan.oct import detect_surface
 
     s = np.full(150, 50.0)

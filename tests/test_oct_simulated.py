@@ -1,6 +1,6 @@
 """The detectors on the simulator's scans, scored against its answer key (truth.json).
 
-Full figures: ``python -m cavityplan.oct.evaluate sim OUT`` (README table). Here: one quick model.
+Full figures: ``python -m cavityplan.oct.evaluate sim OUT`` (docs/studies/oct.md). Here: one quick model.
 """
 
 import pytest

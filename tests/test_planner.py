@@ -187,7 +187,7 @@ def test_every_iterate_is_feasible(mode):
 @pytest.mark.parametrize("name", ["slp_wide_deep", "mlp3_narrow_deep", "mlp6_two_stage"])
 def test_zero_residual_converges_quadratically(name):
     """Measured (errors |X_k - X_gt|): slp_wide_deep 4.3e-1, 1.5e-1, 1.5e-2, 1.5e-4, 1.7e-8, 2.1e-16;
-    e_{k+1} / e_k^2 stays within 0.2 .. 7 for the three models (README, "Planner")."""
+    e_{k+1} / e_k^2 stays within 0.2 .. 7 for the three models (docs/planner.md)."""
     model = MODELS[name]
     x_gt = np.concatenate([[0.0, 0.0, 0.0], t2.rotation(15, 30) @ [0, 0, -1.0]])
     tg = target(model, x_gt)

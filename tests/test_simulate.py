@@ -23,7 +23,7 @@ from cavityplan.simulate import (
 )
 from cavityplan.simulate import physics as ph
 
-# Documented ranges (README "Simulator"): maximum depth and footprint diameter across the beam.
+# Documented ranges (docs/studies/simulator.md): maximum depth and footprint diameter across the beam.
 DEPTH_RANGE_MM = (0.30, 1.10)
 DIAMETER_RANGE_MM = (1.0, 2.2)
 
