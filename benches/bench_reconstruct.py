@@ -4,7 +4,7 @@ Times, in one process, the whole ``reconstruct`` (robust detector, outlier remov
 robust plane fit, segmentation) and its parts, and the paper's argmax for comparison; prints
 seconds per stack and ns per A-scan (column). Target: under 2 s on 2 cores.
 
-    python benches/bench_reconstruct.py [--repeat 3]
+    python benches/bench_reconstruct.py [--repeat 3] [--write benches/results/reconstruct.md [--overwrite]]
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from cavityplan.experiments.provenance import provenance, write_markdown
 from cavityplan.oct import Scan, ScanMeta, detect_surfaces, reconstruct
 from cavityplan.oct._synthetic import synthetic_stack
 
@@ -33,7 +34,15 @@ def best_of(fn, repeat):
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--write", metavar="PATH", help="also write the lines printed, stamped with host, load and commit, to PATH (markdown)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --write file")
     a = p.parse_args()
+    record = provenance()
+    lines: list[str] = []
+
+    def emit(line: str) -> None:
+        print(line)
+        lines.append(line)
     d = synthetic_stack(n_bscans=120, rows=300, cols=300, seed=0, lateral_mm=0.0075, axial_mm=0.0035, bscan_mm=0.02, surface_row=90.0, depth_mm=0.3, radius_mm=0.8)
     m = d["meta"]
     meta = ScanMeta(
@@ -49,18 +58,21 @@ def main() -> None:
     scan = Scan(images=d["images"], meta=meta, path=None)
     n_ascans = d["images"].shape[0] * d["images"].shape[2]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"stack {d['images'].shape} (B-scans, rows, cols), {os.cpu_count()} cores, load average {load:.1f}")
+    emit(f"stack {d['images'].shape} (B-scans, rows, cols), {os.cpu_count()} cores, load average {load:.1f}")
     reconstruct(scan)  # warm-up (imports, first-touch)
     t_rec, rec = best_of(lambda: reconstruct(scan), a.repeat)
     e = np.abs(rec.height_map - d["true_z"]) * 1000
-    print(f"reconstruct (robust) : {t_rec:.3f} s  ({t_rec / n_ascans * 1e9:,.0f} ns per A-scan)  parts: " + ", ".join(f"{k} {v:.3f}" for k, v in rec.timings.items()))
-    print(f"  height error vs truth: median {np.nanmedian(e):.2f} um, p95 {np.nanpercentile(e, 95):.2f} um; cavity cells {int(rec.cavity_mask.sum())}")
+    emit(f"reconstruct (robust) : {t_rec:.3f} s  ({t_rec / n_ascans * 1e9:,.0f} ns per A-scan)  parts: " + ", ".join(f"{k} {v:.3f}" for k, v in rec.timings.items()))
+    emit(f"  height error vs truth: median {np.nanmedian(e):.2f} um, p95 {np.nanpercentile(e, 95):.2f} um; cavity cells {int(rec.cavity_mask.sum())}")
     t_det, _ = best_of(lambda: detect_surfaces(scan.images), a.repeat)
     t_arg, _ = best_of(lambda: detect_surfaces(scan.images, "argmax"), a.repeat)
     t_rec_a, _ = best_of(lambda: reconstruct(scan, "argmax"), a.repeat)
-    print(f"detect_surfaces robust: {t_det:.3f} s   argmax (paper): {t_arg:.3f} s   ratio robust/argmax {t_det / t_arg:.2f}")
-    print(f"reconstruct (argmax) : {t_rec_a:.3f} s")
-    print(f"target < 2 s: {'met' if t_rec < 2.0 else 'NOT met'}")
+    emit(f"detect_surfaces robust: {t_det:.3f} s   argmax (paper): {t_arg:.3f} s   ratio robust/argmax {t_det / t_arg:.2f}")
+    emit(f"reconstruct (argmax) : {t_rec_a:.3f} s")
+    emit(f"target < 2 s: {'met' if t_rec < 2.0 else 'NOT met'}")
+    if a.write:
+        body = "```text\n" + "\n".join(lines) + "\n```\n"
+        write_markdown(a.write, "OCT reconstruction speed (benches/bench_reconstruct.py)", body, record, overwrite=a.overwrite)
 
 
 if __name__ == "__main__":
