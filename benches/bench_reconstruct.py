@@ -17,7 +17,7 @@ import numpy as np
 
 from cavityplan.experiments.provenance import provenance, write_markdown
 from cavityplan.oct import Scan, ScanMeta, detect_surfaces, reconstruct
-from cavityplan.oct._synthetic import synthetic_stack
+from cavityplan.simulate.synthetic import synthetic_stack
 
 
 def best_of(fn, repeat):

@@ -5,10 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from cavityplan import DepthModel, predict_cavity
+from cavityplan import DepthModel, depth_of_cut, predict_cavity
 from cavityplan.dataset import (
     CavityDataset,
-    depth_of_cut,
     fit_local_surface,
     process_cavity,
     top_fraction_center,
@@ -39,6 +38,7 @@ def _synthetic(surface_z, center_xy, v, half=2.0, step=0.02, roi=1.0):
 
 
 def test_depth_of_cut_hand_computed_cases():
+    # cavityplan.depth_of_cut (the one depth of cut; signed, so points below the plane give the spec's |.|).
     # Horizontal surface z = 1, vertical beam: depth is the z gap.
     d = depth_of_cut([[0.3, 0.2, 0.6]], [0, 0, 1], [0, 0, 2], [0, 0, -1])
     assert d[0] == pytest.approx(0.4, abs=1e-15)
@@ -55,7 +55,7 @@ def test_depth_of_cut_hand_computed_cases():
 
 
 def test_depth_of_cut_rejects_a_beam_parallel_to_the_plane():
-    with pytest.raises(ValueError, match="direction: beam is parallel to the local surface plane"):
+    with pytest.raises(ValueError, match="parallel"):
         depth_of_cut([[0, 0, -1]], [0, 0, 0], [0, 0, 1], [1, 0, 0])
 
 

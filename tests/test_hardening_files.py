@@ -14,7 +14,7 @@ import cavityplan
 from cavityplan import _files
 from cavityplan.cli import build_parser, main
 from cavityplan.oct import ScanFormatError, read_dataset, read_scan, reconstruct, write_scan
-from cavityplan.oct._synthetic import synthetic_stack
+from cavityplan.simulate.synthetic import synthetic_stack
 
 HOSTILE_NAMES = ["..", ".", "", "  ", "../x", "a/b", "a\\b", "/etc/passwd", "x\x00y", " lead", "tab\t", 3, None]
 

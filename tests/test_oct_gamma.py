@@ -1,6 +1,6 @@
 """Display-gamma estimate (`display_gamma`) and the gamma-undone tissue-bright threshold.
 
-Figures: ``python -m cavityplan.oct.robustness --gamma auto`` (docs/studies/oct.md, "Robustness of the surface
+Figures: ``cavityplan study oct-robustness --gamma auto`` (docs/studies/oct.md, "Robustness of the surface
 detector"): with ``gamma="auto"`` gamma 0.5 / gamma 2 / fall-off 15 dB measured 1.93 / 2.08 /
 1.63 px pooled MAE (default gamma 1: 6.99 / 10.92 / 3.95), unperturbed 1.08 px.
 """
@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cavityplan.oct.evaluate import find_real_oct
-from cavityplan.oct.robustness import case_seed, load_real, perturb, score_case
+from cavityplan.experiments.oct_real import find_real_oct
+from cavityplan.experiments.oct_robustness import case_seed, load_real, perturb, score_case
 from cavityplan.oct.surface import (
     GAMMA_RANGE,
     RobustOptions,

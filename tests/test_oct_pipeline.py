@@ -7,7 +7,7 @@ import pytest
 
 from cavityplan.cli import main as cli_main
 from cavityplan.oct import read_ply, read_scan, reconstruct, write_scan
-from cavityplan.oct._synthetic import synthetic_stack
+from cavityplan.simulate.synthetic import synthetic_stack
 
 
 @pytest.fixture(scope="module")

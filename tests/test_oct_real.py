@@ -3,14 +3,14 @@
 The data live in <repo>/../shared/data/real-oct (CI has them there too). The robust detector is
 held to its achieved pooled MAE plus a margin so that regressions fail; the paper's argmax is
 checked to reproduce the data README's baseline (50.8 px: it finds the RPE, not the ILM).
-Figures: ``python -m cavityplan.oct.evaluate real``.
+Figures: ``python -m cavityplan.experiments.oct_real real``.
 """
 
 from pathlib import Path
 
 import pytest
 
-from cavityplan.oct.evaluate import find_real_oct, score_real
+from cavityplan.experiments.oct_real import find_real_oct, score_real
 
 ROOT = find_real_oct(Path(__file__).resolve().parent)
 pytestmark = pytest.mark.skipif(ROOT is None, reason="real OCT data not found at <repo>/../shared/data/real-oct")

@@ -1,6 +1,6 @@
 """Robustness of the surface detector to realistic perturbations of the 18 real B-scans.
 
-Figures: ``python -m cavityplan.oct.robustness`` (docs/studies/oct.md, "Robustness of the surface detector").
+Figures: ``cavityplan study oct-robustness`` (docs/studies/oct.md, "Robustness of the surface detector").
 
 Tolerance, from the measured figures: unperturbed, the robust detector scores a pooled MAE of
 1.09 px with 3.0 % gross columns (error > 5 px or no row). Perturbations that keep the image's
@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cavityplan.oct.evaluate import find_real_oct, score_real
-from cavityplan.oct.robustness import (
+from cavityplan.experiments.oct_real import find_real_oct, score_real
+from cavityplan.experiments.oct_robustness import (
     PERTURBATIONS,
     SYNTHETIC,
     case_seed,

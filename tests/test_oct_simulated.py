@@ -1,11 +1,11 @@
 """The detectors on the simulator's scans, scored against its answer key (truth.json).
 
-Full figures: ``python -m cavityplan.oct.evaluate sim OUT`` (docs/studies/oct.md). Here: one quick model.
+Full figures: ``cavityplan study oct-real sim OUT`` (docs/studies/oct.md). Here: one quick model.
 """
 
 import pytest
 
-from cavityplan.oct.evaluate import score_simulated
+from cavityplan.experiments.oct_real import score_simulated
 
 simulate = pytest.importorskip("cavityplan.simulate")
 

@@ -7,7 +7,7 @@ import pytest
 
 from cavityplan import _core
 from cavityplan.oct import RobustOptions, detect_surface, detect_surfaces
-from cavityplan.oct._synthetic import synthetic_stack
+from cavityplan.simulate.synthetic import synthetic_stack
 from cavityplan.oct.surface import _jump_table
 
 

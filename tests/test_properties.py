@@ -429,7 +429,7 @@ def _is_int_text(text: str) -> bool:
 @pytest.fixture(scope="module")
 def scan_dir(tmp_path_factory):
     from cavityplan.oct import write_scan
-    from cavityplan.oct._synthetic import synthetic_stack
+    from cavityplan.simulate.synthetic import synthetic_stack
 
     d = synthetic_stack(n_bscans=3, rows=40, cols=24, seed=5)
     return write_scan(tmp_path_factory.mktemp("p") / "scan", d["images"], incident_vector=(0.0, 0.259, -0.966), **d["meta"])

@@ -48,7 +48,7 @@ def test_auto_takes_the_quadric_where_the_sag_exceeds_the_noise(rng):
         surf = fit_local_surface(pts, surface="auto")
         assert (surf.quadric is not None) == want, R
         assert quadric_is_significant(pts, fit_local_surface(pts, surface="quadric")) == want
-        assert (fit_pre_surface(pts, "auto").kind == "quadratic") == want, R
+        assert (fit_pre_surface(pts, "auto").kind == "quadric") == want, R
 
 
 def test_auto_segments_a_cavity_on_a_strongly_curved_surface_that_the_plane_loses(rng):
@@ -65,7 +65,7 @@ def test_auto_segments_a_cavity_on_a_strongly_curved_surface_that_the_plane_lose
         iou = np.count_nonzero(mask & true) / np.count_nonzero(mask | true)
         assert (iou > 0.85) == good, (kind, iou)
         if good:
-            assert surf.kind == "quadratic"
+            assert surf.kind == "quadric"
 
 
 def test_signed_depths_keep_a_raised_rim_negative():

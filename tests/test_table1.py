@@ -53,7 +53,7 @@ def _records(names=("narrow", "wide"), indices=range(1, 7)):
             pts, inside, v, pc = _cavity(TRUE[name], i)
             proc = process_cavity(pts[inside], pts[~inside], v, seed=(0, i), roi_radius=1.0)
             ds.add(name, i, proc)
-            records.append(CavityRecord(model=name, index=i, path=Path(f"/nonexistent/{name}/cavity-{i}"), incident_vector=v, processed=proc, points=pts))
+            records.append(CavityRecord(setting=name, index=i, path=Path(f"/nonexistent/{name}/cavity-{i}"), incident_vector=v, processed=proc, points=pts))
     return ds, records
 
 
@@ -121,7 +121,7 @@ def test_missing_cavities_are_reported_not_guessed():
     ds.s = np.concatenate([ds.s, ds2.s])
     ds.d = np.concatenate([ds.d, ds2.d])
     records += records2
-    records.append(CavityRecord(model="wide", index=3, path=Path("/x/wide/cavity-3"), error="ValueError: cavity_points: empty cavity ROI (0 points)"))
+    records.append(CavityRecord(setting="wide", index=3, path=Path("/x/wide/cavity-3"), error="ValueError: cavity_points: empty cavity ROI (0 points)"))
     res, _ = table1(ds, records, hidden=(1,), restarts=1, progress=False, truth=False)
     narrow = res["models"][0]
     assert narrow["model"] == "narrow" and narrow["train_indices"] == [1, 5] and narrow["missing_cavities"] == [3]
@@ -136,26 +136,6 @@ def test_regression_errors_closed_form():
     m = DepthModel([1.0], [0.0], [0.0], 0.0, [0.0, 1.0], [0.0, 1.0])  # f = 0.5 everywhere
     e = regression_errors(m, [0.1, 0.2, 0.3, 0.4], [0.5, 0.7, 0.3, 0.5])
     assert e["rmse_mm"] == pytest.approx(np.sqrt(0.08 / 4)) and e["mae_mm"] == pytest.approx(0.1)
-
-
-@pytest.mark.parametrize("layout", ["scattered", "grid"])
-def test_measured_field_matches_the_volume_modules_gridding(layout):
-    from cavityplan import measured_depth_field
-    from cavityplan.experiments.table1 import measured_field
-
-    rng = np.random.default_rng(3)
-    if layout == "scattered":
-        xy = rng.uniform(-1.2, 1.2, (1500, 2))
-        pts = np.column_stack([xy, -0.3 * np.exp(-(xy**2).sum(1) / 0.2) + 0.01 * xy[:, 0]])
-    else:  # a regular grid: many cocircular points, degenerate Delaunay choices
-        pts = _cavity(TRUE["narrow"], 3, step=0.05, half=1.3)[0]
-    v = _beam(20, 45)
-    args = (pts, [0, 0, 0], [-0.01, 0, 1], [0.05, -0.02, 0.0], v)
-    ours = measured_field(*args, 0.02, 1.06)
-    ref = measured_depth_field(*args, 0.02, extent=(-1.06, 1.06, -1.06, 1.06))
-    assert ours.shape == ref.shape
-    np.testing.assert_allclose(ours.origin, ref.origin, atol=1e-12)
-    np.testing.assert_allclose(ours.values, ref.values, atol=1e-12)
 
 
 def test_figures_render(result, tmp_path):
@@ -189,6 +169,6 @@ def test_a_curved_pre_surface_is_scored_with_the_quadric():
     scores = {}
     for surface in ("plane", "quadric"):
         proc = process_cavity(cav.points[inside], pre[ring], v, surface=surface, roi_radius=1.0)
-        rec = CavityRecord(model="dome", index=2, path=Path("/x"), incident_vector=v, processed=proc, points=cav.points)
+        rec = CavityRecord(setting="dome", index=2, path=Path("/x"), incident_vector=v, processed=proc, points=cav.points)
         scores[surface] = score_test_cavity(model, rec, truth=False)["dice"]
     assert scores["quadric"] > 0.99 > scores["plane"] + 0.02

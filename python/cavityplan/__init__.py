@@ -7,10 +7,10 @@ z points up, out of the tissue; the incident vector points into it.
 
 from . import _core
 from .dataset import CavityDataset, ProcessedCavity, process_cavity
-from .fitting import LMSettings, fit_depth_model
+from .fitting import LMSettings
 from .heightmap import HeightMap, ResectionMetrics, load_height_map, resection_metrics
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
-from .model import DepthModel
+from .model import DepthModel, fit_depth_model
 from .planning import PlanResult, plan, plan_many
 from .resection import ResectionPlan, plan_resection, predict_shots
 from .volume import (

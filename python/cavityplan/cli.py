@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._options import COUNT, FINITE_MM, POSITIVE_MM, SEED, number  # noqa: F401 (cli.number and friends: every subcommand's numeric options)
+
 
 def _demo(args: argparse.Namespace) -> int:
     """Predicts one cavity on a planar patch with a hand-set SLP and prints a summary."""
@@ -24,37 +26,6 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"model: {model}")
     print(f"points: {pre.shape[0]}, max depth {cav.depth.max():.4f} mm, jacobian {jac.shape}")
     return 0
-
-
-def number(kind=float, *, min=None, max=None, min_open: bool = False, what: str = "a number"):
-    """An argparse ``type=`` for a numeric option: finite, of ``kind`` (float or int), within bounds.
-
-    Every numeric option of every subcommand goes through this (new subcommands too), so
-    ``nan``, ``inf``, a negative count or a zero radius is refused by argparse (exit 2, the
-    option named) before any work. ``min_open`` makes ``min`` exclusive.
-    """
-
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except (TypeError, ValueError):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if kind is float and not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"expected a finite {what}, got {text!r}")
-        if min is not None and (v <= min if min_open else v < min):
-            raise argparse.ArgumentTypeError(f"expected {what} {'>' if min_open else '>='} {min}, got {text!r}")
-        if max is not None and v > max:
-            raise argparse.ArgumentTypeError(f"expected {what} <= {max}, got {text!r}")
-        return v
-
-    parse.__name__ = what  # argparse names the type in its messages
-    return parse
-
-
-SEED = number(int, min=0, max=2**63 - 1, what="a seed (integer)")
-FINITE_MM = number(float, what="a finite length in mm")
-POSITIVE_MM = number(float, min=0.0, min_open=True, what="a length in mm")
-COUNT = number(int, min=1, max=4096, what="a count (integer)")
 
 
 def _radius(text: str):
@@ -179,6 +150,18 @@ def _resection_study(args: argparse.Namespace) -> int:
     return run_from_args(args)
 
 
+def _study(args: argparse.Namespace) -> int:
+    """Runs one study by name (``cavityplan study`` lists them)."""
+    from .experiments import STUDIES, run_study
+
+    if args.name is None:
+        print("studies (cavityplan study NAME [options]; NAME --help for its options):")
+        for name, (_, what) in STUDIES.items():
+            print(f"  {name:16s} {what}")
+        return 0
+    return run_study(args.name, args.args)
+
+
 def _model_override(text: str):
     """--model I=PATH."""
     k, sep, path = text.partition("=")
@@ -234,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scan", help="scan folder (or its scan.json), see shared/spec/oct-scan-format.md")
     r.add_argument("-o", "--output", required=True, help="output folder (created; existing outputs are kept unless --overwrite)")
     r.add_argument("--method", choices=["robust", "argmax"], default="robust", help="surface detector (default robust; argmax = the paper)")
-    r.add_argument("--pre-surface", choices=["plane", "quadratic"], default="plane", help="pre-ablation surface model")
+    r.add_argument("--pre-surface", choices=["plane", "quadric", "auto", "quadratic"], default="plane", help="pre-ablation surface model: plane (default), quadric, auto (the quadric where measurably curved); quadratic = quadric (old name)")
     r.add_argument("--roi-circle", type=FINITE_MM, nargs=3, metavar=("CX", "CY", "R"), help="manual cavity ROI: circle in world mm")
     r.add_argument("--roi-polygon", metavar="X,Y;X,Y;...", help="manual cavity ROI: polygon vertices in world mm")
     r.add_argument("--threshold-mm", type=POSITIVE_MM, default=None, help="cavity depth threshold (default automatic)")
@@ -283,6 +266,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _study_args(rs)
     rs.set_defaults(func=_resection_study)
+    st = sub.add_parser(
+        "study",
+        help="run a study by name (cavityplan study lists them: families, oct-real, oct-robustness, resection, slope, table2)",
+        description=_study.__doc__ + " Every argument after NAME goes to the study (NAME --help lists them).",
+        add_help=True,
+    )
+    st.add_argument("name", nargs="?", default=None, metavar="NAME", help="the study (omit to list them)")
+    st.add_argument("args", nargs=argparse.REMAINDER, help="the study's own options")
+    st.set_defaults(func=_study)
     return p
 
 

@@ -32,7 +32,7 @@ Slope term (issue 15, not in the paper): given the local incidence cosine of eac
 tuple's cavity (``cos_theta``), :func:`fit_absorption_length` estimates the
 absorption length l of ``d = f(s) + l ln(cos theta)`` (``DepthModel.depth_on_surface``)
 from how the depth of the crater core varies with the incidence across cavities, and
-:func:`fit_depth_model` then refits f on the depths brought to normal incidence.
+:func:`fit_network` then refits f on the depths brought to normal incidence.
 """
 
 from __future__ import annotations
@@ -274,11 +274,12 @@ def _bounds(name: str, a: np.ndarray) -> tuple[float, float]:
     return lo, hi
 
 
-def fit_depth_model(
+def fit_network(
     s,
     d,
     hidden: int = 1,
     *,
+    make,
     seed: int = 0,
     restarts: int = 5,
     val_fraction: float = 0.2,
@@ -293,7 +294,11 @@ def fit_depth_model(
     slope_core: float = 0.5,
     slope_refit: bool = True,
 ):
-    """Fits a :class:`~cavityplan.DepthModel` to (s, d) tuples; see the module docstring.
+    """Fits a depth network to (s, d) tuples; see the module docstring.
+
+    The implementation of :meth:`cavityplan.DepthModel.fit` (call that, or
+    :func:`cavityplan.fit_depth_model`): this module works on arrays and builds each fitted
+    model through ``make``, so it imports no model class (no ``model`` <-> ``fitting`` cycle).
 
     Parameters
     ----------
@@ -301,6 +306,9 @@ def fit_depth_model(
         Distances to the laser centre and depths of cut (mm).
     hidden : int
         Number of hidden units H (1 = the paper's SLP).
+    make : callable
+        ``make(w1, b1, w2, b2, s_range, d_range, absorption_length_mm=0.0)`` -> the model
+        (e.g. :class:`cavityplan.DepthModel`); it must be callable on s and accept ``fit_info_``.
     seed : int
         Seeds the train/validation split and every restart's initialisation.
     restarts : int
@@ -388,7 +396,7 @@ def fit_depth_model(
             raise ValueError(f"cos_theta: expected ({s.shape[0]},) to match s, got {cos_theta.shape}")
         if groups is None:
             raise ValueError("cos_theta: needs groups (the cavity of each tuple) to fit the slope term")
-    kw = dict(hidden=hidden, seed=seed, restarts=restarts, val_fraction=val_fraction, max_fail=max_fail, epochs=epochs, settings=settings)
+    kw = dict(hidden=hidden, seed=seed, restarts=restarts, val_fraction=val_fraction, max_fail=max_fail, epochs=epochs, settings=settings, make=make)
     model = _fit_once(s, d, **kw)
     if not robust:
         if cos_theta is not None:
@@ -511,8 +519,6 @@ def fit_absorption_length(model, s, d, groups, cos_theta, *, core: float = 0.5) 
 
 def _with_slope(model, s, d, groups, cos_theta, core, kw, refit=True):
     """The fitted slope term on ``model``: f refitted on the depths at normal incidence."""
-    from .model import DepthModel
-
     est = fit_absorption_length(model, s, d, groups, cos_theta, core=core)
     l_abs = est["absorption_length_mm"]
     if l_abs > 0 and refit:
@@ -521,15 +527,13 @@ def _with_slope(model, s, d, groups, cos_theta, core, kw, refit=True):
         flat = _fit_once(s, d_flat, **kw)
     else:
         flat = model
-    out = DepthModel(flat.w1, flat.b1, flat.w2, flat.b2, flat.s_range, flat.d_range, absorption_length_mm=l_abs)
+    out = kw["make"](flat.w1, flat.b1, flat.w2, flat.b2, flat.s_range, flat.d_range, absorption_length_mm=l_abs)
     out.fit_info_ = {**flat.fit_info_, "slope": {**est, "f_refitted_at_normal_incidence": bool(l_abs > 0 and refit)}}
     return out
 
 
-def _fit_once(s, d, *, hidden, seed, restarts, val_fraction, max_fail, epochs, settings):
-    """One fit on validated inputs (see :func:`fit_depth_model`)."""
-    from .model import DepthModel
-
+def _fit_once(s, d, *, hidden, seed, restarts, val_fraction, max_fail, epochs, settings, make):
+    """One fit on validated inputs (see :func:`fit_network`)."""
     base = settings or LMSettings()
     cfg = LMSettings(**{**asdict(base), "max_fail": max_fail, "epochs": epochs})
 
@@ -574,7 +578,7 @@ def _fit_once(s, d, *, hidden, seed, restarts, val_fraction, max_fail, epochs, s
         raise RuntimeError("fit: every restart ended with a non-finite error")
     _, r_best, res = best
     w1, b1, w2, b2 = unpack(res.theta, hidden)
-    model = DepthModel(w1, b1, w2, b2, s_range, d_range)
+    model = make(w1, b1, w2, b2, s_range, d_range)
     model.fit_info_ = {
         "method": "levenberg-marquardt (trainlm-style), mapminmax, Nguyen-Widrow init, validation early stopping",
         "hidden": int(hidden),
@@ -591,3 +595,13 @@ def _fit_once(s, d, *, hidden, seed, restarts, val_fraction, max_fail, epochs, s
         "restarts": runs,
     }
     return model
+
+
+def __getattr__(name):
+    # The old import path ``cavityplan.fitting.fit_depth_model`` (it moved to ``cavityplan.model``
+    # so that this module imports no model class); resolved lazily, on use only.
+    if name == "fit_depth_model":
+        from .model import fit_depth_model
+
+        return fit_depth_model
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

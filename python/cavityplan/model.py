@@ -28,6 +28,7 @@ import numpy as np
 from . import _core
 from ._files import atomic_write, read_json
 from ._validate import as_float_array
+from .fitting import fit_network
 
 FORMAT = "cavityplan-depth-model"
 FORMAT_VERSION = 2
@@ -157,14 +158,13 @@ class DepthModel:
     def fit(cls, s, d, hidden: int = 1, **kwargs) -> DepthModel:
         """Fits the network to (s, d) tuples (mm) by Levenberg-Marquardt with early stopping.
 
-        Thin wrapper of :func:`cavityplan.fitting.fit_depth_model` (see it for the
-        keyword arguments ``seed``, ``restarts``, ``val_fraction``, ``max_fail``,
-        ``epochs``, ``groups``, ``settings`` and what is raised). The returned
-        model carries the training curve, stopping epoch and restarts on ``fit_info_``.
+        The one fitting entry point (:func:`fit_depth_model` is the same call). See
+        :func:`cavityplan.fitting.fit_network` for the keyword arguments ``seed``,
+        ``restarts``, ``val_fraction``, ``max_fail``, ``epochs``, ``groups``, ``settings``,
+        ``robust``, ``cos_theta`` and what is raised. The returned model carries the
+        training curve, stopping epoch and restarts on ``fit_info_``.
         """
-        from .fitting import fit_depth_model
-
-        return fit_depth_model(s, d, hidden, **kwargs)
+        return fit_network(s, d, hidden, make=cls, **kwargs)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "model") -> DepthModel:
@@ -224,3 +224,11 @@ def _jsonable(x):
     if isinstance(x, np.generic):
         return x.item()
     return x
+
+
+def fit_depth_model(s, d, hidden: int = 1, **kwargs) -> DepthModel:
+    """Fits a :class:`DepthModel` to (s, d) tuples (mm): the same as :meth:`DepthModel.fit`.
+
+    See :func:`cavityplan.fitting.fit_network` for the keyword arguments and what is raised.
+    """
+    return DepthModel.fit(s, d, hidden, **kwargs)

@@ -440,7 +440,7 @@ def resect_main(args) -> int:
 
 def add_resect_parser(sub) -> None:
     """Registers ``cavityplan resect`` on the CLI's subparsers."""
-    from .cli import number
+    from ._options import number
 
     r = sub.add_parser(
         "resect",

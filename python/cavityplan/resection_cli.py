@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .cli import SEED
+from ._options import SEED
 
 
 def _setting(text: str) -> tuple[int, str]:

@@ -164,40 +164,23 @@ def run_family(
     """
     import shutil
 
-    from ..dataset import CavityDataset, process_cavity
-    from ..oct import read_dataset, read_scan, reconstruct
+    from ..dataset import process_dataset
     from ..simulate import QUICK_MODELS, read_truth, simulate_dataset
     from ..simulate.families import get_family
-    from .table1 import ROI_RADIUS, CavityRecord, table1
+    from .table1 import ROI_RADIUS, table1
 
     fam = get_family(family)
     t0 = time.perf_counter()
     data = Path(workdir) / fam.name
     names = list(models) if models is not None else list(QUICK_MODELS)
     simulate_dataset(data, seed=seed, models=names, quick=quick, family=fam.name, overwrite=True, progress=False)
-    manifest = read_dataset(data)
-    order = sorted({c.model for c in manifest.cavities}, key=lambda m: [c.model for c in manifest.cavities].index(m))
-    ds = CavityDataset.empty()
-    records = []
-    from .table1 import _PRE_SURFACE
 
-    opts = {"pre_surface": _PRE_SURFACE[surface]}
-    for c in manifest.cavities:
-        rec = CavityRecord(model=c.model, index=int(c.index), path=Path(c.path))
-        try:
-            scan = read_scan(c.path)
-            rec.incident_vector = np.asarray(scan.meta.incident_vector, float)
-            r = reconstruct(scan, "robust", **opts)
-            rec.points = r.points
-            rec.extra["cavity_mask"] = (r.cavity_mask, r.x, r.y, scan.meta.axial_spacing_mm)
-            rec.processed = process_cavity(
-                r.cavity_points, r.surround_points, rec.incident_vector, seed=(seed, order.index(c.model), int(c.index)),
-                surface=surface, roi_radius=roi_radius,
-            )  # fmt: skip
-            ds.add(c.model, int(c.index), rec.processed)
-        except (ValueError, FileNotFoundError, OSError) as exc:
-            rec.error = f"{type(exc).__name__}: {exc}"
-        records.append(rec)
+    def keep_mask(rec, r, scan):
+        rec.extra["cavity_mask"] = (r.cavity_mask, r.x, r.y, scan.meta.axial_spacing_mm)
+
+    ds, records = process_dataset(
+        data, seed=seed, method="robust", surface=surface, roi_radius=roi_radius, progress=False, on_reconstruction=keep_mask
+    )
     result, fits = table1(ds, records, seed=seed, hidden=(1,), restarts=restarts, progress=False, truth=True)
     cav_rows = []
     for rec in records:
@@ -330,10 +313,10 @@ def family_markdown(runs: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    from ..cli import SEED
+    from .._options import SEED
     from ..simulate.families import FAMILIES
 
-    p = argparse.ArgumentParser(prog="python -m cavityplan.experiments.families", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="cavityplan study families", description=__doc__.split("\n\n")[0])
     p.add_argument("--families", nargs="+", default=None, help=f"families (default all: {' '.join(FAMILIES)})")
     p.add_argument("--models", nargs="+", default=None, help="phantom-energy models (default: the quick set's two)")
     p.add_argument("--seed", type=SEED, default=0)

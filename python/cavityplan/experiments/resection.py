@@ -778,7 +778,7 @@ def resection_study(
 def build_arg_parser(p=None):
     import argparse
 
-    from ..cli import SEED, number  # the checked numeric types of every subcommand
+    from .._options import SEED, number  # the checked numeric types of every subcommand
 
     p = p or argparse.ArgumentParser(
         prog="python -m cavityplan.experiments.resection", description=__doc__.split("\n\n")[0]

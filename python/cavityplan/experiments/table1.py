@@ -26,13 +26,11 @@ from __future__ import annotations
 import csv
 import json
 import math
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..dataset import CavityDataset, ProcessedCavity, process_cavity
+from ..dataset import CavityDataset, CavityRecord, process_dataset  # noqa: F401 (process_dataset: old import path)
 from ..model import DepthModel
 
 TRAIN = (1, 3, 5)
@@ -55,104 +53,6 @@ PAPER = {
     "overcut_pct": {2: 7.74, 4: 7.68, 6: 6.57},
     "dice_pct": {2: 91.57, 4: 91.51, 6: 90.50},
 }
-
-
-@dataclass
-class CavityRecord:
-    """One cavity after reconstruction and section-6 processing (or the error that stopped it)."""
-
-    model: str
-    index: int
-    path: Path
-    incident_vector: np.ndarray | None = None
-    processed: ProcessedCavity | None = None
-    #: All reconstructed surface points (cavity and surroundings), for the measured field.
-    points: np.ndarray | None = None
-    error: str | None = None
-    seconds: float = 0.0
-    extra: dict = field(default_factory=dict)
-
-
-def process_dataset(
-    data,
-    *,
-    seed: int = 0,
-    method: str = "robust",
-    surface: str = "auto",
-    roi_radius: float | str | None = 1.0,
-    progress: bool = True,
-    reconstruct_options=None,
-) -> tuple[CavityDataset, list[CavityRecord]]:
-    """Reconstructs and processes every cavity of a dataset (``dataset.json`` folder).
-
-    A cavity that cannot be reconstructed or processed is kept as a record with
-    ``error`` set (and no tuples); callers decide whether that is fatal.
-
-    Parameters
-    ----------
-    data : str or Path
-        Dataset folder (or its ``dataset.json``).
-    seed : int
-        Sampling seed; cavity (model m, index i) samples with the stream (seed, m's position, i).
-    method : str
-        Surface detector passed to :func:`cavityplan.oct.reconstruct`.
-    surface : {"auto", "plane", "quadric"}
-        Local surface for the depths (:func:`cavityplan.dataset.process_cavity`); the OCT
-        segmentation's pre-surface follows it (``"auto"`` / ``"plane"`` / ``"quadratic"``)
-        unless ``reconstruct_options`` names one. ``"auto"`` (default) is the spec's plane
-        except where the surround is measurably curved.
-    roi_radius : float, "auto" or None
-        Tuples from every point within this distance (mm) of the beam axis. Default 1 mm,
-        the radius of the volumetric ROI that Table I scores (spec section 7): wider tuples
-        make an H = 1 fit bend to the crater's tail and cost 0.4-0.8 dice points inside it.
-        ``"auto"``: 1.5 x the measured crater radius, at least 1 mm, at most the scanned
-        field (:func:`cavityplan.dataset.process_cavity`): 2-5x closer to the truth over the
-        whole crater, for predictions beyond 1 mm. None = the segmented cavity points only.
-
-    Raises
-    ------
-    FileNotFoundError, ValueError
-        The dataset manifest is missing or malformed (from :func:`cavityplan.oct.read_dataset`).
-    """
-    from tqdm import tqdm
-
-    from ..oct import read_dataset, read_scan, reconstruct
-
-    if surface not in _PRE_SURFACE:
-        raise ValueError(f"surface: expected 'auto', 'plane' or 'quadric', got {surface!r}")
-    opts = dict(reconstruct_options or {})
-    opts.setdefault("pre_surface", _PRE_SURFACE[surface])
-    manifest = read_dataset(data)
-    models = sorted({c.model for c in manifest.cavities}, key=lambda m: [c.model for c in manifest.cavities].index(m))
-    ds = CavityDataset.empty()
-    records = []
-    for c in tqdm(manifest.cavities, desc="reconstructing cavities", unit="cavity", disable=not progress):
-        t0 = time.perf_counter()
-        rec = CavityRecord(model=c.model, index=int(c.index), path=Path(c.path))
-        try:
-            scan = read_scan(c.path)
-            v = scan.meta.incident_vector
-            if v is None:
-                raise ValueError(f"{c.path}/scan.json: laser.incident_vector is missing; the fit needs the known beam direction")
-            rec.incident_vector = np.asarray(v, float)
-            r = reconstruct(scan, method, **opts)
-            rec.points = r.points
-            rec.extra["reconstruction"] = {k: v for k, v in r.summary().items() if k in ("cavity_cells", "cavity_max_depth_mm", "detected_fraction")}
-            rec.processed = process_cavity(
-                r.cavity_points, r.surround_points, rec.incident_vector, seed=(seed, models.index(c.model), int(c.index)),
-                surface=surface,
-                roi_radius=roi_radius,
-            )
-            ds.add(c.model, int(c.index), rec.processed)
-        except (ValueError, FileNotFoundError, OSError) as exc:
-            rec.error = f"{type(exc).__name__}: {exc}"
-        rec.seconds = time.perf_counter() - t0
-        records.append(rec)
-    return ds, records
-
-
-#: OCT segmentation pre-surface for each local-surface choice of the tuples.
-_PRE_SURFACE = {"auto": "auto", "plane": "plane", "quadric": "quadratic"}
 
 
 def regression_errors(model: DepthModel, s, d) -> dict:
@@ -220,64 +120,19 @@ def _metrics_dict(vm) -> dict:
 def measured_field(post_points, plane_point, plane_normal, center, direction, step: float, half_width: float, depth=None):
     """Gridded measured depth field on the laser plane of (center, direction), as a GridDepth.
 
-    The same field as :func:`cavityplan.measured_depth_field` (signed depths of cut by
-    :func:`cavityplan.volume.depth_of_cut`, mapped by the laser plane, linear on the same
-    scipy Delaunay triangulation, 0 outside the convex hull, nodes on multiples of
-    ``step`` over [-half_width, half_width]^2), but the grid nodes are filled triangle by
-    triangle (:func:`rasterize_linear`) instead of by ``scipy.interpolate.griddata``,
-    whose per-triangle LAPACK solves threaded OpenBLAS makes 10-50x slower on a busy
-    2-core machine. A test checks both agree. ``depth`` (N,), if given, replaces the
-    plane's depths of cut (the quadric local surface of a curved pre-surface).
+    :func:`cavityplan.measured_depth_field` (signed depths of cut, mapped by the laser plane,
+    linear on the Delaunay triangulation by :meth:`cavityplan.GridDepth.from_points`, 0 outside
+    the convex hull) over the square [-half_width, half_width]^2, nodes on multiples of
+    ``step``. ``depth`` (N,), if given, replaces the plane's depths of cut (the quadric local
+    surface of a curved pre-surface).
     """
-    from .. import GridDepth, laser_plane
-    from ..volume import depth_of_cut
+    from .. import GridDepth, laser_plane, measured_depth_field
 
-    d = depth_of_cut(post_points, plane_point, plane_normal, direction) if depth is None else np.asarray(depth, float)
+    extent = (-half_width, half_width, -half_width, half_width)
+    if depth is None:
+        return measured_depth_field(post_points, plane_point, plane_normal, center, direction, step, extent=extent)
     uw = laser_plane(center, direction).to_plane(post_points)
-    k0 = math.floor(-half_width / step - 1e-9)
-    k1 = math.ceil(half_width / step + 1e-9)
-    g = step * np.arange(k0, k1 + 1)
-    return GridDepth(rasterize_linear(uw, d, g), (g[0], g[0]), step)
-
-
-def rasterize_linear(uw, values, g) -> np.ndarray:
-    """Piecewise-linear interpolation on the Delaunay triangulation of ``uw`` at the grid g x g.
-
-    Returns ``out[i, j]`` at (u, w) = (g[j], g[i]); 0 outside the convex hull. Every
-    triangle writes the barycentric interpolant at the grid nodes inside it (nodes on a
-    shared edge get the same value from either side).
-    """
-    from scipy.spatial import Delaunay
-
-    tri = Delaunay(uw).simplices
-    a, b, c = uw[tri[:, 0]], uw[tri[:, 1]], uw[tri[:, 2]]
-    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-    ok = np.abs(det) > 1e-14
-    tri, a, b, c, det = tri[ok], a[ok], b[ok], c[ok], det[ok]
-    step, g0, n = g[1] - g[0], g[0], g.size
-    lo = np.minimum(np.minimum(a, b), c)
-    hi = np.maximum(np.maximum(a, b), c)
-    j0 = np.clip(np.ceil((lo - g0) / step - 1e-9).astype(int), 0, n)
-    j1 = np.clip(np.floor((hi - g0) / step + 1e-9).astype(int), -1, n - 1)
-    cu, cw = np.maximum(j1[:, 0] - j0[:, 0] + 1, 0), np.maximum(j1[:, 1] - j0[:, 1] + 1, 0)
-    cnt = cu * cw
-    out = np.zeros((n, n))
-    if cnt.sum() == 0:
-        return out
-    t_idx = np.repeat(np.arange(tri.shape[0]), cnt)
-    k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    ju = j0[t_idx, 0] + k % cu[t_idx]
-    jw = j0[t_idx, 1] + k // cu[t_idx]
-    pu, pw = g[ju], g[jw]
-    l1 = ((pu - a[t_idx, 0]) * (c[t_idx, 1] - a[t_idx, 1]) - (c[t_idx, 0] - a[t_idx, 0]) * (pw - a[t_idx, 1])) / det[t_idx]
-    l2 = ((b[t_idx, 0] - a[t_idx, 0]) * (pw - a[t_idx, 1]) - (pu - a[t_idx, 0]) * (b[t_idx, 1] - a[t_idx, 1])) / det[t_idx]
-    l0 = 1.0 - l1 - l2
-    eps = 1e-10
-    inside = (l0 >= -eps) & (l1 >= -eps) & (l2 >= -eps)
-    vals = np.asarray(values, float)
-    v = l0 * vals[tri[t_idx, 0]] + l1 * vals[tri[t_idx, 1]] + l2 * vals[tri[t_idx, 2]]
-    out[jw[inside], ju[inside]] = v[inside]
-    return out
+    return GridDepth.from_points(uw, depth, step, extent=extent)
 
 
 def _signed_depth(pc, points):

@@ -304,9 +304,9 @@ def noise_report(model, levels=(0.0, 0.002, 0.005, 0.01, 0.02), seed: int = 0, n
 
 
 def main(argv=None) -> int:
-    from ..cli import SEED
+    from .._options import SEED
 
-    ap = argparse.ArgumentParser(prog="python -m cavityplan.experiments.table2", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="cavityplan study table2", description=__doc__.split("\n")[0])
     ap.add_argument("--protocol", choices=["paper", "stress", "both"], default="both")
     ap.add_argument("--mode", choices=["free", "unit", "both"], default="both")
     ap.add_argument("--seed", type=SEED, default=0)

@@ -10,7 +10,14 @@ Stage 1 of the pipeline (paper section "Cavity reconstruction from OCT B-scan").
 * ``pipeline``: :func:`reconstruct` and :class:`Reconstruction` (``.save`` writes PLY/NPZ/PNG).
 """
 
-from .cavity import PlaneSurface, QuadraticSurface, fit_pre_surface, roi_mask, segment_cavity
+from .cavity import (
+    PlaneSurface,
+    QuadraticSurface,
+    QuadricSurface,
+    fit_pre_surface,
+    roi_mask,
+    segment_cavity,
+)
 from .cloud import clean_height_map, grid_points, read_ply, write_ply
 from .denoise import bilateral, fill_padding, gaussian, padding_rows
 from .io import (
@@ -33,6 +40,7 @@ __all__ = [
     "Dataset",
     "PlaneSurface",
     "QuadraticSurface",
+    "QuadricSurface",
     "Reconstruction",
     "RobustOptions",
     "Scan",

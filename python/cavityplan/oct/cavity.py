@@ -3,8 +3,9 @@
 The pre-ablation surface is fitted to the measured surface *around* the cavity, robustly: an
 asymmetric trimmed least-squares fit that starts from the upper half of the points and drops
 points that lie well below the current fit (the cavity) or far from it (outliers) until the set
-settles. Kinds: ``"plane"`` (z = a x + b y + c) or ``"quadratic"`` (a low-order surface for curved
-samples). The cavity is the connected region deeper than a threshold below the fit (measured
+settles. Kinds (the package's one vocabulary, :mod:`cavityplan.geometry`): ``"plane"``
+(z = a x + b y + c), ``"quadric"`` (a quadratic height field for curved samples; ``"quadratic"``
+is accepted as its older name) or ``"auto"``. The cavity is the connected region deeper than a threshold below the fit (measured
 along the surface normal), holes filled; or, as in the paper, a manual ROI (circle or polygon,
 world mm).
 """
@@ -17,7 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["PlaneSurface", "QuadraticSurface", "fit_pre_surface", "roi_mask", "segment_cavity"]
+from ..geometry import curvature_is_significant, surface_kind
+
+__all__ = ["PlaneSurface", "QuadricSurface", "QuadraticSurface", "fit_pre_surface", "roi_mask", "segment_cavity"]
 
 
 def _design(kind: str, x: np.ndarray, y: np.ndarray, x0: float, y0: float) -> np.ndarray:
@@ -73,13 +76,13 @@ class PlaneSurface:
 
 
 @dataclass(frozen=True)
-class QuadraticSurface(PlaneSurface):
+class QuadricSurface(PlaneSurface):
     """z = c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 with u = x - x0, v = y - y0.
 
     ``point`` and ``normal`` are those at (x0, y0); :meth:`normal_at` gives the local normal.
     """
 
-    kind: str = "quadratic"
+    kind: str = "quadric"
 
     def z(self, x, y) -> np.ndarray:
         u = np.asarray(x, dtype=np.float64) - self.x0
@@ -103,17 +106,22 @@ class QuadraticSurface(PlaneSurface):
         return gap * self.normal_at(p[:, 0], p[:, 1])[:, 2]
 
 
+#: The class's name before the one vocabulary (kept for old imports).
+QuadraticSurface = QuadricSurface
+
+
 def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = None, k: float = 3.0, max_iter: int = 30) -> PlaneSurface:
     """Robust fit of the pre-ablation surface to surface points that may include a cavity.
 
     Parameters
     ----------
     points : array_like, shape (N, 3)
-        World points (mm); N >= 3 (plane) or 6 (quadratic).
-    kind : {"plane", "quadratic", "auto"}
-        ``"auto"``: the quadratic fit, kept only if its departure from the least-squares
-        plane of its inliers (RMS, sqrt((RSS_plane - RSS_quadratic) / N)) exceeds
-        :data:`cavityplan.dataset.CURVATURE_SIGNIFICANCE` (2) robust sigmas of its
+        World points (mm); N >= 3 (plane) or 6 (quadric).
+    kind : {"plane", "quadric", "auto"}
+        ``"quadratic"`` is accepted for ``"quadric"``.
+        ``"auto"``: the quadric fit, kept only if its departure from the least-squares
+        plane of its inliers (RMS, sqrt((RSS_plane - RSS_quadric) / N)) exceeds
+        :data:`cavityplan.geometry.CURVATURE_SIGNIFICANCE` (2) robust sigmas of its
         residuals; else the plane fit. A strongly curved sample fitted by a plane leaves
         the whole field edge "below" the plane, and the cavity is lost.
     below_mm : float, optional
@@ -125,7 +133,7 @@ def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = Non
 
     Returns
     -------
-    PlaneSurface or QuadraticSurface
+    PlaneSurface or QuadricSurface
 
     Raises
     ------
@@ -137,11 +145,10 @@ def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = Non
         raise ValueError(f"points: expected (N, 3), got {p.shape}")
     if not np.all(np.isfinite(p)):
         raise ValueError("points: contains non-finite values")
-    if kind not in ("plane", "quadratic", "auto"):
-        raise ValueError(f"kind: expected 'plane', 'quadratic' or 'auto', got {kind!r}")
+    kind = surface_kind(kind, "kind")
     if kind == "auto":
         if p.shape[0] >= 6:
-            quad = fit_pre_surface(p, "quadratic", below_mm=below_mm, k=k, max_iter=max_iter)
+            quad = fit_pre_surface(p, "quadric", below_mm=below_mm, k=k, max_iter=max_iter)
             if _curvature_is_significant(p, quad, k):
                 return quad
         return fit_pre_surface(p, "plane", below_mm=below_mm, k=k, max_iter=max_iter)
@@ -173,24 +180,17 @@ def fit_pre_surface(points, kind: str = "plane", *, below_mm: float | None = Non
     # Re-centre on the inliers so that .point is a measured surface point, not the cavity's.
     cx, cy = float(inl_x.mean()), float(inl_y.mean())
     coef = np.linalg.lstsq(_design(kind, inl_x, inl_y, cx, cy), z[inl], rcond=None)[0]
-    cls = PlaneSurface if kind == "plane" else QuadraticSurface
+    cls = PlaneSurface if kind == "plane" else QuadricSurface
     return cls(coef=coef, x0=cx, y0=cy, sigma=sigma, n_inliers=int(inl.sum()))
 
 
-def _curvature_is_significant(p: np.ndarray, quad: QuadraticSurface, k: float) -> bool:
-    """Nested-model test of ``kind="auto"`` on the quadratic's inliers (|residual| <= k sigma)."""
-    from ..dataset import CURVATURE_SIGNIFICANCE
-
+def _curvature_is_significant(p: np.ndarray, quad: QuadricSurface, k: float) -> bool:
+    """Nested-model test of ``kind="auto"`` on the quadric's inliers (|residual| <= k sigma)."""
     r = p[:, 2] - quad.z(p[:, 0], p[:, 1])
     inl = np.abs(r) <= k * quad.sigma
     if inl.sum() < 7:
         return False
-    a = _design("quadratic", p[inl, 0], p[inl, 1], quad.x0, quad.y0)
-    z = p[inl, 2]
-    rq = z - a @ np.linalg.lstsq(a, z, rcond=None)[0]
-    rp = z - a[:, :3] @ np.linalg.lstsq(a[:, :3], z, rcond=None)[0]
-    gap = float(np.sqrt(max(float(rp @ rp - rq @ rq), 0.0) / inl.sum()))
-    return gap > CURVATURE_SIGNIFICANCE * max(quad.sigma, 1e-12)
+    return curvature_is_significant(_design("quadric", p[inl, 0], p[inl, 1], quad.x0, quad.y0), p[inl, 2], quad.sigma)
 
 
 def roi_mask(x, y, roi) -> np.ndarray:
@@ -246,7 +246,7 @@ def segment_cavity(
     ----------
     x : (cols,), y : (n_bscans,), height_map : (n_bscans, cols)
         World grid and surface z (mm), NaN where missing.
-    kind : {"plane", "quadratic", "auto"}
+    kind : {"plane", "quadric", "auto"}
         Pre-surface model (see :func:`fit_pre_surface`); with ``"auto"`` the choice is made
         on the whole field and again on the final surround.
     threshold_mm : float, optional
@@ -277,6 +277,7 @@ def segment_cavity(
     y = np.asarray(y, dtype=np.float64)
     if z.shape != (y.size, x.size):
         raise ValueError(f"height_map: expected ({y.size}, {x.size}), got {z.shape}")
+    kind = surface_kind(kind, "kind")
     valid = np.isfinite(z)
     xx, yy = np.meshgrid(x, y)
     need = 3 if kind in ("plane", "auto") else 6

@@ -36,7 +36,7 @@ class Reconstruction:
         Cells dropped as outliers.
     points : ndarray (N, 3)
         The surface point cloud (finite cells of ``height_map``).
-    pre_surface : PlaneSurface or QuadraticSurface
+    pre_surface : PlaneSurface or QuadricSurface
         Robust fit around the cavity: ``.z(x, y)``, ``.point``, ``.normal`` (upward).
     cavity_mask : ndarray of bool (n_bscans, cols)
     cavity_points : ndarray (K, 3)
@@ -254,8 +254,9 @@ def reconstruct(
         A scan from :func:`read_scan`, or its folder.
     method : {"robust", "argmax"}
         Surface detector (see :func:`detect_surface`).
-    pre_surface : {"plane", "quadratic", "auto"}
-        Model of the pre-ablation surface (``"auto"``: the quadratic only where the
+    pre_surface : {"plane", "quadric", "auto"}
+        Model of the pre-ablation surface (:mod:`cavityplan.geometry`; ``"quadratic"`` is
+        accepted for ``"quadric"``; ``"auto"``: the quadric only where the
         surface is measurably curved, see :func:`cavityplan.oct.fit_pre_surface`).
     roi : dict or sequence, optional
         Manual cavity ROI in world mm (``{"circle": [cx, cy, r]}`` or ``{"polygon": [[x, y], ...]}``);
