@@ -15,8 +15,8 @@ import pytest
 import cavityplan
 from cavityplan import DepthModel, GridDepth, laser_plane, normal_equations, predict_cavity
 from cavityplan.oct import read_scan, reconstruct, write_scan
-from cavityplan.simulate.synthetic import synthetic_stack
 from cavityplan.oct.surface import detect_surface, detect_surfaces
+from cavityplan.simulate.synthetic import synthetic_stack
 
 GOOD = dict(w1=[-2.5], b1=[0.3], w2=[1.1], b2=0.05, s_range=[0.0, 1.5], d_range=[0.0, 0.8])
 

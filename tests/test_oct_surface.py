@@ -7,8 +7,8 @@ import pytest
 
 from cavityplan import _core
 from cavityplan.oct import RobustOptions, detect_surface, detect_surfaces
-from cavityplan.simulate.synthetic import synthetic_stack
 from cavityplan.oct.surface import _jump_table
+from cavityplan.simulate.synthetic import synthetic_stack
 
 
 def step_image(rows, cols, surface, rng=None, air=10.0, tissue=150.0, noise=0.0, layer=None):
