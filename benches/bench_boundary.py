@@ -71,6 +71,22 @@ def plan_forms(model, pre, tg, x0):
                 "inequalities": ineq,
             },
         ),
+        "constraints=, settings= objects": (
+            base,
+            {
+                "constraints": cavityplan.PlanConstraints(
+                    center_bounds=(lo[:3], hi[:3]),
+                    direction_bounds=(lo[3:], hi[3:]),
+                    equality=eq,
+                    inequalities=ineq,
+                ),
+                "settings": cavityplan.PlanSettings(max_iter=500),
+            },
+        ),
+        "settings keywords (tol, max_iter, ...)": (
+            base,
+            {"tol": 1e-10, "gtol": 1e-10, "max_iter": 500, "coarse": True},
+        ),
         'mode="unit"': (base, {"mode": "unit"}),
         "trace=True": (base, {"trace": True}),
         "lists, not arrays": ((pre.tolist(), tg.tolist(), model, x0.tolist()), {}),

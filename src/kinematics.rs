@@ -118,6 +118,21 @@ pub fn check_points(arg: &str, points: &[[f64; 3]]) -> Result<()> {
             "expected (M, 3) with M >= 1, got M = 0",
         ));
     }
+    // One branch-free pass (x * 0 is NaN exactly for non-finite x, and NaN survives the sum),
+    // then a search for the row only when something is not finite.
+    let flat = points.as_flattened();
+    let mut acc = [0.0_f64; 8];
+    let chunks = flat.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += c[i] * 0.0;
+        }
+    }
+    let probe = acc.iter().sum::<f64>() + rest.iter().map(|v| v * 0.0).sum::<f64>();
+    if probe == 0.0 {
+        return Ok(());
+    }
     for (k, p) in points.iter().enumerate() {
         if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
             return Err(CoreError::arg(

@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 
 import cavityplan
-from cavityplan import DepthModel, cavity_jacobian, plan, plan_many, predict_cavity
+from cavityplan import (
+    DepthModel,
+    PlanConstraints,
+    PlanSettings,
+    PlanStatus,
+    cavity_jacobian,
+    plan,
+    plan_many,
+    predict_cavity,
+)
 from cavityplan.experiments import table2 as t2
 from cavityplan.planning import default_bounds
 
@@ -209,7 +218,7 @@ def test_lower_above_upper_is_infeasible():
     model = MODELS["slp_medium_deep"]
     tg = target(model, np.array([0, 0, 0, 0, 0, -1.0]))
     r = plan(PRE, tg, model, [0, 0, 0, 0, 0, -1.0], center_bounds=([1.0, -2, -np.inf], [-1.0, 2, np.inf]))
-    assert r.status == "infeasible" and not r.success
+    assert r.status == PlanStatus.INFEASIBLE and not r.success
     assert "lower bound 1 exceeds upper bound -1 on p_c,x" in r.message
     assert np.all(np.isnan(r.x))
 
@@ -218,7 +227,7 @@ def test_equality_outside_bounds_is_infeasible():
     model = MODELS["slp_medium_deep"]
     tg = target(model, np.array([0, 0, 0, 0, 0, -1.0]))
     r = plan(PRE, tg, model, [0, 0, 0, 0, 0, -1.0], center_z=5.0, center_bounds=([-2, -2, -1.0], [2, 2, 1.0]))
-    assert r.status == "infeasible"
+    assert r.status == PlanStatus.INFEASIBLE
     assert "p_c,z = 5 outside its bounds [-1, 1]" in r.message
 
 
@@ -228,7 +237,7 @@ def test_contradictory_general_inequalities_are_infeasible():
     # v_x + v_y >= 0.5 and v_x + v_y <= 0.2
     ineq = (np.array([[0, 0, 0, -1.0, -1.0, 0], [0, 0, 0, 1.0, 1.0, 0]]), np.array([0.5, -0.2]))
     r = plan(PRE, tg, model, [0, 0, 0, 0, 0, -1.0], inequalities=ineq)
-    assert r.status == "infeasible"
+    assert r.status == PlanStatus.INFEASIBLE
     assert "infeasible constraints" in r.message
 
 
@@ -239,7 +248,7 @@ def test_plateau_is_reported_honestly_without_recovery():
     # crater started in the box corner, off the cloud (radius 1.5 mm): no gradient reaches it
     x0 = np.array([2.0, 2.0, 0.0, 0.0, 0.0, -1.0])
     r = plan(PRE, tg, model, x0, recover=False)
-    assert r.status == "plateau" and not r.success
+    assert r.status == PlanStatus.PLATEAU and not r.success
     assert "plateau" in r.message and "recovery off" in r.message
     assert r.cost >= 0.5 * r.flat_cost
     r2 = plan(PRE, tg, model, x0, recover=True)
@@ -253,7 +262,7 @@ def test_collapsed_direction_is_a_plateau():
     tg = target(model, x_gt)
     # |v_c| bounded to [0, 0.01]: the best feasible cut is almost no cut at all
     r = plan(PRE, tg, model, [0, 0, 0, 0, 0, -0.005], direction_bounds=([-0.01] * 3, [0.01] * 3), recover=False)
-    assert r.status == "plateau" and not r.success
+    assert r.status == PlanStatus.PLATEAU and not r.success
 
 
 def test_noisy_targets_report_residual_and_distance():
@@ -300,7 +309,7 @@ def test_result_fields_and_types():
     for k in ("x", "success", "status", "message", "nit", "nfev", "cost", "grad_norm", "constraint_violation"):
         assert k in r
     assert r.x.shape == (6,) and r.center.shape == (3,) and r.direction.shape == (3,)
-    assert r.status == "converged" and r.success and r.status_code == 0
+    assert r.status == PlanStatus.CONVERGED and r.success and r.status_code == 0
     assert r.cost < 1e-20 and r.grad_norm < 1e-6 and r.nit >= 1
 
 
@@ -402,18 +411,50 @@ def _hostile_plateau_problem():
 @pytest.mark.parametrize("max_iter", [100, 10**5, 2**40, 2**63 - 1])
 def test_huge_max_iter_ends_and_says_what_stopped_it(max_iter):
     pre, tg, model, x0 = _hostile_plateau_problem()
-    r = plan(pre, tg, model, x0, max_iter=max_iter, max_restarts=2)
+    # max_iter limits the whole plan, max_iter_run one local run; huge values of both still end.
+    r = plan(pre, tg, model, x0, max_iter=max_iter, max_iter_run=max_iter, max_restarts=2)
     assert not r.success
-    assert r.nit <= 2 * 3 * min(max_iter, 10**6)  # coarse + fine per start, 3 starts
-    assert r.status in ("plateau", "no_progress", "max_iterations", "stalled")
-    if max_iter == 100:
-        assert r.nit <= 600
-    r1 = plan(pre, tg, model, x0, max_iter=max_iter, recover=False, coarse=False)
+    assert r.nit <= min(max_iter, 2 * 3 * 10**6)  # coarse + fine per start, 3 starts
+    assert r.status in (
+        PlanStatus.PLATEAU,
+        PlanStatus.NO_PROGRESS,
+        PlanStatus.MAX_ITERATIONS,
+        PlanStatus.STALLED,
+    )
+    r1 = plan(
+        pre, tg, model, x0, max_iter=max_iter, max_iter_run=max_iter, recover=False, coarse=False
+    )
     # Whatever the status, the message says what ended the run (the limit when it did).
     if r1.nit == max_iter:
-        assert f"iteration limit {max_iter}" in r1.message
+        assert f"iteration limit {max_iter} reached (max_iter," in r1.message
     else:
         assert r1.nit < max_iter and "iteration limit" not in r1.message
+
+
+@pytest.mark.parametrize("max_iter", [1, 7, 40, 150])
+@pytest.mark.parametrize("recover", [False, True])
+def test_max_iter_limits_the_whole_plan(max_iter, recover):
+    # A limit is a promise: max_iter counts the iterations of every run (coarse and fine stage,
+    # every restart) together; when it stops the plan, the status and the message say so.
+    pre, tg, model, x0 = _hostile_plateau_problem()
+    r = plan(pre, tg, model, x0, max_iter=max_iter, recover=recover, max_restarts=6)
+    assert 1 <= r.nit <= max_iter
+    if r.nit == max_iter and r.status == PlanStatus.MAX_ITERATIONS:
+        assert f"iteration limit {max_iter} reached (max_iter, all runs" in r.message
+    # Stopping early never counts as success, and the best run is reported with its status.
+    assert not r.success
+
+
+@pytest.mark.parametrize("max_iter_run", [1, 5, 30])
+def test_max_iter_run_limits_each_local_run(max_iter_run):
+    pre, tg, model, x0 = _hostile_plateau_problem()
+    r = plan(pre, tg, model, x0, max_iter_run=max_iter_run, recover=False, coarse=False)
+    # (this problem's runs end on the plateau; the message then says what ended the run)
+    assert r.nit == max_iter_run and r.status in (PlanStatus.MAX_ITERATIONS, PlanStatus.PLATEAU)
+    assert f"iteration limit {max_iter_run} reached (max_iter_run, one local run)" in r.message
+    # With the coarse stage and restarts: at most 2 runs per start, (1 + 2) starts.
+    r = plan(pre, tg, model, x0, max_iter_run=max_iter_run, max_restarts=2)
+    assert r.nit <= 2 * 3 * max_iter_run
 
 
 def test_no_progress_is_reported_as_such():
@@ -421,7 +462,7 @@ def test_no_progress_is_reported_as_such():
     # With the plateau test and the recovery off, what ends a creeping run is the
     # no-progress rule (the iteration limit is far away).
     r = plan(pre, tg, model, x0, max_iter=2**40, recover=False, coarse=False)
-    assert r.status in ("no_progress", "plateau", "stalled")
+    assert r.status in (PlanStatus.NO_PROGRESS, PlanStatus.PLATEAU, PlanStatus.STALLED)
     assert not r.success and r.nit < 10**6
 
 
@@ -458,7 +499,7 @@ def test_constraint_rows_hold_whatever_their_scale(scale):
     eq = (np.array([[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]]) * scale, np.array([0.05]) * scale)
     ineq = (np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]]) * scale, np.array([-0.08]) * scale)  # x <= 0.08
     r = plan(pre, tg, model, [0, 0, 0.05, 0, 0, -1], equality=eq, inequalities=ineq)
-    assert r.status != "infeasible"
+    assert r.status != PlanStatus.INFEASIBLE
     assert abs(r.x[2] - 0.05) <= 1e-9 and r.x[0] <= 0.08 + 1e-9
     assert r.constraint_violation <= 1e-9
 
@@ -477,4 +518,116 @@ def test_far_feasible_start_is_not_called_infeasible(shift):
     pre = PRE + o
     tg = predict_cavity(pre, o + [0.1, 0.0, 0.0], [0.1, 0.0, -1.0], model).points
     r = plan(pre, tg, model, np.r_[o, 0, 0, -1])
-    assert r.status != "infeasible", r.message
+    assert r.status != PlanStatus.INFEASIBLE, r.message
+
+
+# --- issue 14: settings and constraints objects, the status enum, the result mapping -------
+
+
+def test_keywords_and_objects_give_the_same_plan():
+    model = MODELS["slp_medium_deep"]
+    tg = target(model, np.array([0.1, 0.0, 0.0, 0.1, 0.0, -1.0]))
+    lo, hi = default_bounds(PRE)
+    kw_c = {
+        "center_bounds": (lo[:3], hi[:3]),
+        "direction_bounds": (lo[3:], hi[3:]),
+        "inequalities": ([0, 0, 0, 0, 0, 1.0], 0.5),
+        "center_z": 0.0,
+    }
+    kw_s = {"tol": 1e-11, "max_iter": 300, "max_iter_run": 80, "mode": "free", "max_restarts": 2}
+    x0 = [0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
+    a = plan(PRE, tg, model, x0, **kw_c, **kw_s)
+    b = plan(PRE, tg, model, x0, constraints=PlanConstraints(**kw_c), settings=PlanSettings(**kw_s))
+    c = plan(
+        PRE,
+        tg,
+        model,
+        x0,
+        constraints=PlanConstraints(center_z=0.0).replace(**kw_c),
+        settings=PlanSettings(**kw_s),
+    )
+    # a keyword changes a given object
+    d = plan(PRE, tg, model, x0, constraints=PlanConstraints(**kw_c), settings=PlanSettings(tol=1.0), tol=1e-11, max_iter=300, max_iter_run=80, max_restarts=2)  # fmt: skip
+    for r in (b, c, d):
+        np.testing.assert_array_equal(a.x, r.x)
+        assert a.nit == r.nit and a.status == r.status
+    many = plan_many(
+        PRE, tg[None], model, x0, constraints=PlanConstraints(**kw_c), settings=PlanSettings(**kw_s)
+    )
+    np.testing.assert_array_equal(many[0].x, a.x)
+
+
+def test_settings_objects_validate_and_name_the_field():
+    s = PlanSettings()
+    assert s.max_iter == 1000 and s.max_iter_run == 100 and s.mode == "free" and s.recover is True
+    assert set(s.to_dict()) == set(PlanSettings._fields)
+    assert PlanSettings(max_iter=5) == PlanSettings().replace(max_iter=5) != s
+    for kw, field in [
+        ({"tol": 0.0}, "tol"),
+        ({"mu0": -1.0}, "mu0"),
+        ({"plateau_ratio": 1.5}, "plateau_ratio"),
+        ({"max_iter_run": 0}, "max_iter_run"),
+        ({"max_iter": True}, "max_iter"),
+        ({"recover": "yes"}, "recover"),
+        ({"mode": "Free"}, "mode"),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            PlanSettings(**kw)
+    with pytest.raises(TypeError, match="unknown setting"):
+        PlanSettings(max_iters=5)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'max_iters'"):
+        plan(PRE, PRE, MODELS["slp_medium_deep"], [0, 0, 0, 0, 0, -1.0], max_iters=5)
+    with pytest.raises(TypeError, match="settings"):
+        plan(PRE, PRE, MODELS["slp_medium_deep"], [0, 0, 0, 0, 0, -1.0], settings={"tol": 1e-3})
+
+
+def test_constraint_objects_check_rows_when_built():
+    c = PlanConstraints(center_z="free", equality=([0, 0, -1.0, 0, 0, 0], 0.2))
+    assert c.center_z == "free" and c.center_bounds is None
+    a, b = c.equality
+    assert a.shape == (1, 6) and b.shape == (1,) and b[0] == 0.2
+    for kw, msg in [
+        ({"equality": (np.zeros(6), 0.0)}, "equality: row 0 is all zeros"),
+        ({"inequalities": (np.ones((2, 6)), [1.0])}, "inequalities b: expected"),
+        ({"inequalities": (np.ones((1, 5)), [1.0])}, "inequalities A: expected"),
+        ({"center_bounds": ([0, 0, np.nan], [1, 1, 1])}, "center_bounds lower: contains NaN"),
+        ({"direction_bounds": [1, 2, 3]}, "direction_bounds: expected a"),
+        ({"center_z": np.inf}, "center_z: must be finite"),
+        ({"center_z": "fixed"}, "center_z: expected"),
+        ({"equality": ([[0, 0, -1e-300, 0, 0, 0]], [1e300])}, "equality: row 0 is badly scaled"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            PlanConstraints(**kw)
+    with pytest.raises(TypeError, match="center_bounds"):
+        PlanConstraints(center_bounds=(["a", "b", "c"], [1, 1, 1]))
+
+
+def test_status_is_an_int_enum_with_the_text_in_message():
+    model = MODELS["slp_medium_deep"]
+    r = plan(PRE, target(model, np.array([0, 0, 0, 0, 0, -1.0])), model, [0.1, 0.1, 0, 0.1, 0, -1])
+    assert isinstance(r.status, PlanStatus) and r.status == 0 and r.status is PlanStatus.CONVERGED
+    assert str(r.status) == "converged" and f"{r.status:>10s}" == " converged"
+    assert r.status_code == int(r.status) and r.message.startswith("converged")
+    lo, hi = default_bounds(PRE)
+    lo[4] = 2.0
+    r = plan(PRE, PRE, model, [0, 0, 0, 0, 0, -1.0], direction_bounds=(lo[3:], hi[3:]))
+    assert r.status is PlanStatus.INFEASIBLE and r.status_code == 4 and "v_c,y" in r.message
+
+
+def test_result_is_a_read_only_mapping():
+    model = MODELS["slp_medium_deep"]
+    r = plan(PRE, target(model, np.array([0, 0, 0, 0, 0, -1.0])), model, [0.1, 0.1, 0, 0.1, 0, -1])
+    d = dict(r)
+    assert list(d) == list(r.keys()) == list(r) and len(r) == len(d) == 14 and "iterates" not in r
+    assert all(d[k] is r[k] or d[k] == r[k] for k in d)
+    assert r["x"] is r.x and np.shares_memory(r.center, r.x) and r.get("nope", 3) == 3
+    assert r.to_dict().keys() == d.keys() and [k for k, _ in r.items()] == list(d)
+    with pytest.raises(KeyError):
+        r["nope"]
+    with pytest.raises(AttributeError):
+        _ = r.iterates
+    with pytest.raises(AttributeError):
+        r.cost = 0.0
+    assert "message" in repr(r) and "iterates" in plan(
+        PRE, PRE, model, [0, 0, 0, 0, 0, -1.0], trace=True
+    )

@@ -14,13 +14,21 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from cavityplan import DepthModel, RadialDepth, plan, plan_many, predict_cavity, volume_metrics  # noqa: E402
+from cavityplan import (  # noqa: E402
+    DepthModel,
+    PlanStatus,
+    RadialDepth,
+    plan,
+    plan_many,
+    predict_cavity,
+    volume_metrics,
+)
 
 MODEL = DepthModel([-2.5], [0.3], [1.1], 0.05, [0.0, 1.5], [0.0, 0.8])
 G = np.linspace(-1.5, 1.5, 12)
 XX, YY = np.meshgrid(G, G)
 PRE = np.column_stack([XX.ravel(), YY.ravel(), np.zeros(XX.size)])
-STATUSES = {"converged", "max_iterations", "plateau", "stalled", "infeasible", "numerical_failure", "no_progress"}
+STATUSES = set(PlanStatus)
 
 def fixed(n):
     """n cases, derandomised (the same n cases on every run), no deadline, no database."""
@@ -66,9 +74,9 @@ def problems(draw):
 
 def check_result(r, kw, max_iter, max_restarts):
     assert r.status in STATUSES
-    assert r.success == (r.status == "converged")
+    assert r.success == (r.status == PlanStatus.CONVERGED)
     assert r.nit <= 2 * (1 + max_restarts) * max_iter
-    if r.status == "infeasible":
+    if r.status == PlanStatus.INFEASIBLE:
         assert np.isnan(r.x).all()
         return
     assert np.isfinite(r.x).all() and np.isfinite(r.cost) and r.cost >= 0

@@ -11,7 +11,7 @@ from .fitting import LMSettings
 from .heightmap import HeightMap, ResectionMetrics, load_height_map, resection_metrics
 from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
 from .model import DepthModel, fit_depth_model
-from .planning import PlanResult, plan, plan_many
+from .planning import PlanConstraints, PlanResult, PlanSettings, PlanStatus, plan, plan_many
 from .resection import ResectionPlan, plan_resection, predict_shots
 from .volume import (
     GridDepth,
@@ -44,7 +44,10 @@ __all__ = [
     "plan",
     "plan_many",
     "plan_resection",
+    "PlanConstraints",
     "PlanResult",
+    "PlanSettings",
+    "PlanStatus",
     "predict_cavity",
     "predict_shots",
     "PredictedCavity",

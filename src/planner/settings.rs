@@ -43,8 +43,12 @@ pub struct Settings {
     /// active constraints absorb with multipliers >= 0) has norm <= gtol * (1 + |grad F(X_start)|).
     /// Default 1e-10.
     pub gtol: f64,
-    /// Iteration limit of one local run (each iteration costs one pass over the points). Default 100.
+    /// Iteration limit of the whole plan: iterations over every local run together (the coarse
+    /// and the fine stage of the first start and of every restart; each iteration costs one
+    /// pass over the points). The plan ends when it is used up. Default 1000.
     pub max_iter: usize,
+    /// Iteration limit of one local run (one stage from one start). Default 100.
+    pub max_iter_run: usize,
     /// Restart from data-driven starts when a run stalls, lands on the no-crater plateau or ends
     /// at a suspicious cost (see `suspicious_ratio`). Default true.
     pub recover: bool,
@@ -72,7 +76,8 @@ impl Default for Settings {
             mode: Mode::Free,
             tol: 1e-10,
             gtol: 1e-10,
-            max_iter: 100,
+            max_iter: 1000,
+            max_iter_run: 100,
             recover: true,
             max_restarts: 6,
             suspicious_ratio: 1e-2,
@@ -102,6 +107,9 @@ impl Settings {
         positive("mu0", self.mu0)?;
         if self.max_iter == 0 {
             return Err(CoreError::arg("max_iter", "must be >= 1, got 0"));
+        }
+        if self.max_iter_run == 0 {
+            return Err(CoreError::arg("max_iter_run", "must be >= 1, got 0"));
         }
         for (f, v) in [
             ("suspicious_ratio", self.suspicious_ratio),

@@ -38,10 +38,45 @@ pub const NO_PROGRESS_REL: f64 = 1e-5;
 #[derive(Debug, Clone, PartialEq)]
 enum RunEnd {
     Converged(&'static str),
-    MaxIterations,
+    MaxIterations(Limit),
     NoProgress(f64),
     Stalled(String),
     Numerical(String),
+}
+
+/// Which iteration limit ended a run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Limit {
+    /// `max_iter_run`, the limit of one local run.
+    Run,
+    /// `max_iter`, the limit of the whole plan (what the earlier runs left of it).
+    Plan,
+}
+
+impl Limit {
+    /// The limit's value and what it counts, for messages.
+    fn describe(self, settings: &Settings) -> String {
+        match self {
+            Limit::Run => format!(
+                "iteration limit {} reached (max_iter_run, one local run)",
+                settings.max_iter_run
+            ),
+            Limit::Plan => format!(
+                "iteration limit {} reached (max_iter, all runs of the plan together)",
+                settings.max_iter
+            ),
+        }
+    }
+}
+
+/// The iteration limit of the next local run when `used` iterations of the plan are spent.
+fn run_limit(settings: &Settings, used: usize) -> (usize, Limit) {
+    let left = settings.max_iter.saturating_sub(used);
+    if left <= settings.max_iter_run {
+        (left, Limit::Plan)
+    } else {
+        (settings.max_iter_run, Limit::Run)
+    }
 }
 
 struct Run {
@@ -232,6 +267,7 @@ fn local_run(
     settings: &Settings,
     x: [f64; 6],
     weight: f64,
+    (max_iter, limit): (usize, Limit),
     qp: &mut StepQp,
     observer: &mut Observer,
     g_ref: &mut f64,
@@ -266,11 +302,19 @@ fn local_run(
         let step = match step_at(chart, cons, &st.x, &st.ne, None, st.mu, qp) {
             Ok(s) => s,
             Err(msg) => {
-                // A failed step QP: more damping, then give up at the limit.
+                // A failed step QP: more damping, then give up at the limit (checked before
+                // counting the iteration, so that nit never passes max_iter).
+                if st.nit >= max_iter {
+                    return Run {
+                        state: st,
+                        end: RunEnd::Numerical(msg),
+                        grad_norm: f64::NAN,
+                    };
+                }
                 st.mu *= st.nu;
                 st.nu *= 2.0;
                 st.nit += 1;
-                if st.mu > MU_MAX || st.nit >= settings.max_iter {
+                if st.mu > MU_MAX {
                     return Run {
                         state: st,
                         end: RunEnd::Numerical(msg),
@@ -304,10 +348,10 @@ fn local_run(
                 grad_norm,
             };
         }
-        if st.nit >= settings.max_iter {
+        if st.nit >= max_iter {
             return Run {
                 state: st,
-                end: RunEnd::MaxIterations,
+                end: RunEnd::MaxIterations(limit),
                 grad_norm,
             };
         }
@@ -446,6 +490,7 @@ fn coarse_to_fine(
     settings: &Settings,
     x: [f64; 6],
     subset: &Option<Subset>,
+    used: usize,
     qp: &mut StepQp,
     observer: &mut Observer,
     g_ref: &mut f64,
@@ -463,6 +508,7 @@ fn coarse_to_fine(
             settings,
             x,
             ps.len() as f64 / m,
+            run_limit(settings, used),
             qp,
             observer,
             g_ref,
@@ -481,6 +527,7 @@ fn coarse_to_fine(
         settings,
         start,
         1.0,
+        run_limit(settings, used + nit),
         qp,
         observer,
         g_ref,
@@ -727,6 +774,7 @@ pub fn plan_observed(
         settings,
         start,
         &subset,
+        0,
         &mut qp,
         &mut observer,
         &mut g_ref,
@@ -741,6 +789,9 @@ pub fn plan_observed(
     let mut restarts = 0;
     if settings.recover && !good(&best) {
         for s in restart_starts(problem, &start, settings.mode, settings.max_restarts) {
+            if nit >= settings.max_iter {
+                break; // the plan's iteration limit is used up: no more restarts
+            }
             let Ok(xs) = feasible_start(cons, &s, settings.mode) else {
                 continue;
             };
@@ -751,6 +802,7 @@ pub fn plan_observed(
                 settings,
                 xs,
                 &subset,
+                nit,
                 &mut qp,
                 &mut observer,
                 &mut g_ref,
@@ -774,7 +826,7 @@ pub fn plan_observed(
     let x = run.state.x;
     let ended = match &run.end {
         RunEnd::Converged(why) => format!("converged: {why}"),
-        RunEnd::MaxIterations => format!("iteration limit {} reached", settings.max_iter),
+        RunEnd::MaxIterations(limit) => limit.describe(settings),
         RunEnd::NoProgress(_) => format!("no progress over {NO_PROGRESS_ITER} iterations"),
         RunEnd::Stalled(m) => format!("stalled: {m}"),
         RunEnd::Numerical(m) => format!("numerical failure: {m}"),
@@ -793,11 +845,12 @@ pub fn plan_observed(
     } else {
         match run.end {
             RunEnd::Converged(why) => (Status::Converged, format!("converged: {why}")),
-            RunEnd::MaxIterations => (
+            RunEnd::MaxIterations(limit) => (
                 Status::MaxIterations,
                 format!(
-                    "iteration limit {} reached, projected gradient {:.3e}",
-                    settings.max_iter, run.grad_norm
+                    "{}, projected gradient {:.3e}",
+                    limit.describe(settings),
+                    run.grad_norm
                 ),
             ),
             RunEnd::NoProgress(f) => (

@@ -7,8 +7,8 @@
 
 use crate::error::CoreError;
 use numpy::ndarray::Ix2;
-use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use numpy::{PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use std::borrow::Cow;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -152,4 +152,39 @@ pub fn vec1(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<f64>> {
     let out: Vec<f64> = v.iter().copied().collect();
     crate::error::check_finite(arg, &out).map_err(to_py)?;
     Ok(out)
+}
+
+/// Any array-like as a float64 array: a float64 ndarray is read as it is (no copy), anything
+/// else goes through `numpy.asarray(obj, dtype="float64")` (lists, other dtypes), and what
+/// numpy cannot convert is a `TypeError` naming `arg`.
+pub fn any_array<'py>(
+    arg: &str,
+    obj: &Bound<'py, PyAny>,
+) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+    if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
+        if let Ok(r) = a.try_readonly() {
+            return Ok(r);
+        }
+    }
+    let py = obj.py();
+    let type_name = obj
+        .get_type()
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_else(|_| "?".into());
+    let conv = py
+        .import("numpy")?
+        .call_method1("asarray", (obj, "float64"))
+        .map_err(|e| {
+            PyTypeError::new_err(format!(
+                "{arg}: expected an array of numbers, got {type_name} ({e})"
+            ))
+        })?;
+    let a = conv.cast_into::<PyArrayDyn<f64>>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{arg}: expected an array of numbers, got {type_name}"
+        ))
+    })?;
+    a.try_readonly()
+        .map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))
 }

@@ -1,42 +1,320 @@
-//! Bindings of [`crate::planner`]. Constraint matrices arrive as (k, 6) float64 arrays (k may
-//! be 0) in the paper's form A X + b = 0 / A X + b <= 0; bounds as 6-vectors with +-inf for
-//! "no bound". Results go back as dicts that `cavityplan.planning` wraps in `PlanResult`.
+//! Bindings of [`crate::planner`].
+//!
+//! * `PlanSettings` wraps [`Settings`] and `PlanConstraints` the constraint arguments; both are
+//!   validated when built (errors name the field) and shared by `plan` and `plan_many`. Each
+//!   field is named once, here; `cavityplan.planning` builds these objects from its keywords.
+//! * `PlanResult` is the result, with attribute and item access like scipy's `OptimizeResult`
+//!   (`r.x`, `r["x"]`, `keys()`, `dict(r)`); built here, so no Python dict is made per call.
+//!
+//! Constraint rows use the paper's form A X + b = 0 / A X + b <= 0; bounds are 3-vectors on p_c
+//! and v_c with +-inf for "no bound" (absent bounds: the default box around each problem's
+//! surface, [`default_box`]).
 
-use super::convert::{detached, points, to_py, vector};
+use super::convert::{any_array, detached, rows, to_py, vector};
 use super::depth::PyDepthNet;
+use crate::kinematics::check_correspondences;
 use crate::planner::problem::{default_box, fix_z_row};
 use crate::planner::{self, Constraints, Job, Mode, PlanResult, Problem, Settings};
 use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyReadonlyArrayDyn};
-use pyo3::exceptions::PyValueError;
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArrayDyn};
+use pyo3::exceptions::{PyKeyError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::intern;
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::sync::PyOnceLock;
+use pyo3::types::{PyBool, PyDict, PyList, PyString, PyTuple, PyType};
 
-/// (k, 6) rows, finite, naming `arg`.
-fn rows6(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 6]>> {
-    let v = a.as_array();
-    let sh = v.shape();
-    if sh.len() != 2 || sh[1] != 6 {
+// ----------------------------------------------------------------------------------------
+// Value parsing (every error names the field).
+
+fn repr(v: &Bound<'_, PyAny>) -> String {
+    v.repr()
+        .map(|r| r.to_string())
+        .unwrap_or_else(|_| "?".into())
+}
+
+/// The largest count accepted (counts are int64 on every platform's side of the boundary).
+const COUNT_MAX: u64 = i64::MAX as u64;
+
+/// An integer (Python int or numpy integer, not bool or float) in [min, 2**63 - 1].
+fn count(field: &str, v: &Bound<'_, PyAny>, min: u64) -> PyResult<usize> {
+    let err = || {
+        PyValueError::new_err(format!(
+            "{field}: expected an integer in [{min}, 2**63 - 1], got {}",
+            repr(v)
+        ))
+    };
+    if v.is_instance_of::<PyBool>() || v.is_instance_of::<pyo3::types::PyFloat>() {
+        return Err(err());
+    }
+    let n: u64 = v.extract().map_err(|_| err())?;
+    if n < min || n > COUNT_MAX {
+        return Err(err());
+    }
+    usize::try_from(n).map_err(|_| err())
+}
+
+/// A real number (float, int or numpy scalar); the settings check its range.
+fn real(field: &str, v: &Bound<'_, PyAny>) -> PyResult<f64> {
+    if v.is_instance_of::<PyString>() {
         return Err(PyValueError::new_err(format!(
-            "{arg}: expected (k, 6), got {sh:?}"
+            "{field}: expected a number, got {}",
+            repr(v)
         )));
     }
-    let mut out = Vec::with_capacity(sh[0]);
-    for (i, r) in v.outer_iter().enumerate() {
-        let row = [r[0], r[1], r[2], r[3], r[4], r[5]];
-        if row.iter().any(|x| !x.is_finite()) {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: row {i} holds a non-finite value"
-            )));
+    v.extract::<f64>()
+        .map_err(|_| PyValueError::new_err(format!("{field}: expected a number, got {}", repr(v))))
+}
+
+fn flag(field: &str, v: &Bound<'_, PyAny>) -> PyResult<bool> {
+    v.extract::<bool>().map_err(|_| {
+        PyValueError::new_err(format!("{field}: expected True or False, got {}", repr(v)))
+    })
+}
+
+fn mode(v: &Bound<'_, PyAny>) -> PyResult<Mode> {
+    let bad = || {
+        PyValueError::new_err(format!(
+            "mode: expected \"free\" or \"unit\", got {}",
+            repr(v)
+        ))
+    };
+    let s = v.cast::<PyString>().map_err(|_| bad())?;
+    Mode::parse(s.to_str()?).map_err(|_| bad())
+}
+
+/// Keyword arguments as (name, value) pairs, in the order given.
+fn kwarg_items<'py>(
+    kwargs: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Vec<(String, Bound<'py, PyAny>)>> {
+    let mut out = Vec::new();
+    if let Some(kw) = kwargs {
+        for (k, v) in kw.iter() {
+            out.push((k.extract::<String>()?, v));
         }
-        out.push(row);
     }
     Ok(out)
 }
 
+// ----------------------------------------------------------------------------------------
+// PlanSettings
+
+/// The settings fields, in the order of `repr` and `_fields`.
+const SETTINGS_FIELDS: [&str; 12] = [
+    "mode",
+    "tol",
+    "gtol",
+    "max_iter",
+    "max_iter_run",
+    "recover",
+    "max_restarts",
+    "suspicious_ratio",
+    "plateau_ratio",
+    "collapse_ratio",
+    "mu0",
+    "coarse",
+];
+
+/// PlanSettings(**fields): settings of `plan` and `plan_many`, validated when built (a bad
+/// value raises ValueError naming the field; an unknown field TypeError).
+///
+/// Fields (defaults in brackets):
+///
+/// * mode ["free"]: "free" (v_c a free 3-vector, the paper) or "unit" (v_c on the unit sphere).
+/// * tol [1e-10]: step tolerance: converged when an accepted step |dX| <= tol (1 + |X|) with a
+///   projected gradient below 1e3 gtol (scaled as below).
+/// * gtol [1e-10]: converged when the projected gradient norm <= gtol (1 + its start value).
+/// * max_iter [1000]: iteration limit of the whole plan: all local runs together (coarse and
+///   fine stage of the first start and of every restart). In [1, 2**63 - 1].
+/// * max_iter_run [100]: iteration limit of one local run. In [1, 2**63 - 1].
+/// * recover [True]: restart from data-driven starts after a plateau, a stall or a suspicious cost.
+/// * max_restarts [6]: restarts the recovery may use (>= 0).
+/// * suspicious_ratio [1e-2]: a final cost above this times F_flat triggers the recovery.
+/// * plateau_ratio [0.5], collapse_ratio [0.05]: the no-crater plateau test (F >= plateau_ratio
+///   F_flat, or |v_c| below collapse_ratio times its start norm). Each in (0, 1).
+/// * mu0 [1e-3]: initial Levenberg-Marquardt factor (damping = mu |grad F|), > 0.
+/// * coarse [True]: converge on a subsample first when M >= 256, then finish on all points.
+///
+/// Each iteration is one pass over the points; every run also ends after 100 iterations
+/// without progress (status NO_PROGRESS), so a huge limit still ends.
+#[pyclass(name = "PlanSettings", module = "cavityplan", frozen, eq)]
+#[derive(Clone, PartialEq)]
+pub struct PySettings {
+    pub inner: Settings,
+}
+
+impl PySettings {
+    fn set(s: &mut Settings, name: &str, v: &Bound<'_, PyAny>) -> PyResult<()> {
+        match name {
+            "mode" => s.mode = mode(v)?,
+            "tol" => s.tol = real(name, v)?,
+            "gtol" => s.gtol = real(name, v)?,
+            "max_iter" => s.max_iter = count(name, v, 1)?,
+            "max_iter_run" => s.max_iter_run = count(name, v, 1)?,
+            "recover" => s.recover = flag(name, v)?,
+            "max_restarts" => s.max_restarts = count(name, v, 0)?,
+            "suspicious_ratio" => s.suspicious_ratio = real(name, v)?,
+            "plateau_ratio" => s.plateau_ratio = real(name, v)?,
+            "collapse_ratio" => s.collapse_ratio = real(name, v)?,
+            "mu0" => s.mu0 = real(name, v)?,
+            "coarse" => s.coarse = flag(name, v)?,
+            _ => {
+                return Err(PyTypeError::new_err(format!(
+                    "PlanSettings: unknown setting {name:?} (the settings are {})",
+                    SETTINGS_FIELDS.join(", ")
+                )))
+            }
+        }
+        Ok(())
+    }
+
+    fn get<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
+        let s = &self.inner;
+        Ok(Some(match name {
+            "mode" => s.mode.name().into_pyobject(py)?.into_any(),
+            "tol" => s.tol.into_pyobject(py)?.into_any(),
+            "gtol" => s.gtol.into_pyobject(py)?.into_any(),
+            "max_iter" => s.max_iter.into_pyobject(py)?.into_any(),
+            "max_iter_run" => s.max_iter_run.into_pyobject(py)?.into_any(),
+            "recover" => PyBool::new(py, s.recover).to_owned().into_any(),
+            "max_restarts" => s.max_restarts.into_pyobject(py)?.into_any(),
+            "suspicious_ratio" => s.suspicious_ratio.into_pyobject(py)?.into_any(),
+            "plateau_ratio" => s.plateau_ratio.into_pyobject(py)?.into_any(),
+            "collapse_ratio" => s.collapse_ratio.into_pyobject(py)?.into_any(),
+            "mu0" => s.mu0.into_pyobject(py)?.into_any(),
+            "coarse" => PyBool::new(py, s.coarse).to_owned().into_any(),
+            _ => return Ok(None),
+        }))
+    }
+
+    fn with(base: &Settings, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        let mut s = base.clone();
+        for (k, v) in kwarg_items(kwargs)? {
+            Self::set(&mut s, &k, &v)?;
+        }
+        s.validate().map_err(to_py)?;
+        Ok(PySettings { inner: s })
+    }
+}
+
+#[pymethods]
+impl PySettings {
+    #[new]
+    #[pyo3(signature = (**kwargs))]
+    fn new(kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        Self::with(&Settings::default(), kwargs)
+    }
+
+    /// A copy with the fields given changed (validated like the constructor).
+    #[pyo3(signature = (**kwargs))]
+    fn replace(&self, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        Self::with(&self.inner, kwargs)
+    }
+
+    /// The field names.
+    #[classattr]
+    fn _fields(py: Python<'_>) -> PyResult<Bound<'_, PyTuple>> {
+        PyTuple::new(py, SETTINGS_FIELDS)
+    }
+
+    fn __getattr__<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
+        self.get(py, name)?
+            .ok_or_else(|| pyo3::exceptions::PyAttributeError::new_err(name.to_string()))
+    }
+
+    fn __dir__(&self) -> Vec<&'static str> {
+        let mut v = SETTINGS_FIELDS.to_vec();
+        v.extend(["replace", "to_dict", "_fields"]);
+        v
+    }
+
+    /// The fields as a dict.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for f in SETTINGS_FIELDS {
+            d.set_item(f, self.get(py, f)?)?;
+        }
+        Ok(d)
+    }
+
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        let mut parts = Vec::new();
+        for f in SETTINGS_FIELDS {
+            if let Some(v) = self.get(py, f)? {
+                parts.push(format!("{f}={}", repr(&v)));
+            }
+        }
+        Ok(format!("PlanSettings({})", parts.join(", ")))
+    }
+}
+
+// ----------------------------------------------------------------------------------------
+// PlanConstraints
+
+const CONSTRAINT_FIELDS: [&str; 5] = [
+    "center_z",
+    "center_bounds",
+    "direction_bounds",
+    "equality",
+    "inequalities",
+];
+
+/// How p_c,z is held.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum CenterZ {
+    /// At each problem's x0[2] (the paper's A1, b1), unless equality rows are given.
+    AtStart,
+    /// At this value (in addition to any equality rows).
+    Fixed(f64),
+    /// Not held.
+    Free,
+}
+
+type Bounds3 = Option<([f64; 3], [f64; 3])>;
+/// Constraint rows (A_i, b_i) of A X + b = 0 or <= 0.
+type Rows = Vec<([f64; 6], f64)>;
+
+/// PlanConstraints(*, center_z=None, center_bounds=None, direction_bounds=None, equality=None,
+/// inequalities=None): the linear constraints of `plan` and `plan_many`, checked when built
+/// (errors name the field and the row).
+///
+/// * center_z: None (default): p_c,z is fixed at each problem's x0[2] (the paper's
+///   A1 = [0 0 -1 0 0 0], b1 = alpha) unless `equality` is given, which then replaces it.
+///   A number fixes p_c,z there (in addition to `equality`). "free": no constraint on p_c,z.
+/// * center_bounds, direction_bounds: (lower, upper) pairs of 3-vectors bounding p_c (mm) and
+///   v_c, +-inf for none. Defaults: p_c,x and p_c,y within +-2 mm of each problem's surface
+///   centre (mean x, y of its points), p_c,z unbounded; v_c in [-1, 1]^3.
+/// * equality: (A1 (k, 6), b1 (k,)): rows A1 X + b1 = 0 (one row may be given as (6,) and a
+///   scalar). In mode "unit" they may involve p_c only.
+/// * inequalities: (A (k, 6), b (k,)): rows A X + b <= 0.
+///
+/// Rows are normalised to unit norm (so their scale does not matter); a row of zeros, a
+/// non-finite entry or a row whose b / |A| is not a finite float64 raises ValueError.
+#[pyclass(name = "PlanConstraints", module = "cavityplan", frozen)]
+#[derive(Clone)]
+pub struct PyConstraints {
+    center_z: CenterZ,
+    center: Bounds3,
+    direction: Bounds3,
+    /// Equality rows as given (A1, b1); None when `equality` was not given.
+    eq: Option<Rows>,
+    ineq: Option<Rows>,
+}
+
+impl Default for PyConstraints {
+    fn default() -> Self {
+        PyConstraints {
+            center_z: CenterZ::AtStart,
+            center: None,
+            direction: None,
+            eq: None,
+            ineq: None,
+        }
+    }
+}
+
 /// A (3,) bound vector: NaN rejected, +-inf allowed (no bound), naming `arg`.
-fn bound3(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; 3]> {
+fn bound3(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<[f64; 3]> {
+    let a = any_array(arg, obj)?;
     let v = a.as_array();
     if v.ndim() != 1 || v.len() != 3 {
         return Err(PyValueError::new_err(format!(
@@ -53,290 +331,595 @@ fn bound3(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; 3]> {
     Ok(out)
 }
 
-fn parts(b: [&OptArr; 4]) -> PyResult<[Option<[f64; 3]>; 4]> {
-    let names = [
-        "center_bounds lower",
-        "center_bounds upper",
-        "direction_bounds lower",
-        "direction_bounds upper",
-    ];
-    let mut out = [None; 4];
-    for k in 0..4 {
-        if let Some(a) = b[k] {
-            out[k] = Some(bound3(names[k], a)?);
-        }
+/// The two items of a pair argument, or a ValueError saying what was expected.
+fn pair<'py>(
+    arg: &str,
+    what: &str,
+    obj: &Bound<'py, PyAny>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let bad = || PyValueError::new_err(format!("{arg}: expected {what}"));
+    if obj.is_instance_of::<PyString>() || obj.len().map_err(|_| bad())? != 2 {
+        return Err(bad());
     }
-    Ok(out)
+    Ok((
+        obj.get_item(0).map_err(|_| bad())?,
+        obj.get_item(1).map_err(|_| bad())?,
+    ))
 }
 
-fn vecn(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>, n: usize) -> PyResult<Vec<f64>> {
-    let v = a.as_array();
-    if v.ndim() != 1 || v.len() != n {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected ({n},) to match its matrix, got {:?}",
-            v.shape()
-        )));
+fn bounds_pair(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<Bounds3> {
+    if obj.is_none() {
+        return Ok(None);
     }
-    let out: Vec<f64> = v.iter().copied().collect();
-    crate::error::check_finite(arg, &out).map_err(to_py)?;
-    Ok(out)
+    let (lo, hi) = pair(arg, "a (lower, upper) pair of 3-vectors", obj)?;
+    Ok(Some((
+        bound3(&format!("{arg} lower"), &lo)?,
+        bound3(&format!("{arg} upper"), &hi)?,
+    )))
 }
 
-/// The constraint arguments of a call, before they are resolved per problem. Absent bounds
-/// mean the default box around each problem's surface ([`default_box`]); `fix_z_at_x0` adds
-/// p_c,z = x0[2] per problem, `center_z` p_c,z = that value.
-struct Spec {
-    lower: Option<Vec<Vec<f64>>>,
-    upper: Option<Vec<Vec<f64>>>,
-    /// Bounds on p_c and v_c given alone (`center_bounds`, `direction_bounds`): they replace
-    /// that half of `lower`/`upper` or of the default box.
-    parts: [Option<[f64; 3]>; 4],
-    eq_rows: Vec<[f64; 6]>,
-    eq_b: Vec<Vec<f64>>,
-    ineq: Vec<([f64; 6], f64)>,
-    fix_z_at_x0: bool,
-    center_z: Option<f64>,
-}
-
-type OptArr<'py> = Option<PyReadonlyArrayDyn<'py, f64>>;
-
-#[allow(clippy::too_many_arguments)]
-fn spec(
-    n: usize,
-    lower: &OptArr,
-    upper: &OptArr,
-    eq_a: &OptArr,
-    eq_b: &OptArr,
-    ineq_a: &OptArr,
-    ineq_b: &OptArr,
-    fix_z_at_x0: bool,
-    center_z: Option<f64>,
-) -> PyResult<Spec> {
-    let lo = match lower {
-        Some(a) => Some(batch_rows("lower", a, 6, n, true)?),
-        None => None,
-    };
-    let hi = match upper {
-        Some(a) => Some(batch_rows("upper", a, 6, n, true)?),
-        None => None,
-    };
-    if lo.is_some() != hi.is_some() {
-        return Err(PyValueError::new_err(
-            "lower, upper: give both bounds or neither (neither = the default box)",
-        ));
+/// (A (k, 6), b (k,)) rows, one row allowed as (6,) with a scalar b; finite, naming `arg`.
+fn rows_pair(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<Option<Rows>> {
+    if obj.is_none() {
+        return Ok(None);
     }
-    let eq_rows = match eq_a {
-        Some(a) => rows6("equality", a)?,
-        None => vec![],
-    };
-    let eq_b = match eq_b {
-        Some(b) => batch_rows("equality", b, eq_rows.len(), n, false)?,
-        None if eq_rows.is_empty() => vec![vec![]],
-        None => {
-            return Err(PyValueError::new_err(
-                "equality: rows given without offsets b1",
-            ))
-        }
-    };
-    let ia = match ineq_a {
-        Some(a) => rows6("inequalities", a)?,
-        None => vec![],
-    };
-    let ib = match ineq_b {
-        Some(b) => vecn("inequalities", b, ia.len())?,
-        None if ia.is_empty() => vec![],
-        None => {
-            return Err(PyValueError::new_err(
-                "inequalities: rows given without offsets b",
-            ))
-        }
-    };
-    if let Some(z) = center_z {
-        if !z.is_finite() {
+    let (a, b) = pair(arg, "an (A, b) pair with A (k, 6) and b (k,)", obj)?;
+    let a = any_array(&format!("{arg} A"), &a)?;
+    let b = any_array(&format!("{arg} b"), &b)?;
+    let (av, bv) = (a.as_array(), b.as_array());
+    let k = match av.shape() {
+        [6] => 1,
+        [k, 6] => *k,
+        sh => {
             return Err(PyValueError::new_err(format!(
-                "center_z: must be finite, got {z}"
+                "{arg} A: expected (k, 6), got {sh:?}"
+            )))
+        }
+    };
+    let bs: Vec<f64> = match bv.shape() {
+        [] if k == 1 => vec![bv.iter().copied().next().unwrap_or(f64::NAN)],
+        [n] if *n == k => bv.iter().copied().collect(),
+        sh => {
+            return Err(PyValueError::new_err(format!(
+                "{arg} b: expected ({k},) to match A, got {sh:?}"
+            )))
+        }
+    };
+    let flat: Vec<f64> = av.iter().copied().collect();
+    let mut out = Vec::with_capacity(k);
+    for (i, (r, bi)) in flat.chunks_exact(6).zip(bs).enumerate() {
+        let row = [r[0], r[1], r[2], r[3], r[4], r[5]];
+        if row.iter().any(|x| !x.is_finite()) || !bi.is_finite() {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: row {i} holds a non-finite value"
             )));
         }
+        out.push((row, bi));
     }
-    Ok(Spec {
-        lower: lo,
-        upper: hi,
-        parts: [None; 4],
-        eq_rows,
-        eq_b,
-        ineq: ia.into_iter().zip(ib).collect(),
-        fix_z_at_x0,
-        center_z,
-    })
+    Ok(Some(out))
 }
 
-fn row6(r: &[f64]) -> [f64; 6] {
-    [r[0], r[1], r[2], r[3], r[4], r[5]]
-}
-
-impl Spec {
-    /// The constraints of problem i.
-    fn build(&self, i: usize, points: &[[f64; 3]], x0: &[f64; 6]) -> PyResult<Constraints> {
-        let (lo, hi) = match (&self.lower, &self.upper) {
-            (Some(l), Some(h)) => (
-                row6(&l[pick_len(l.len(), i)]),
-                row6(&h[pick_len(h.len(), i)]),
-            ),
-            _ => default_box(points),
+fn center_z(obj: &Bound<'_, PyAny>) -> PyResult<CenterZ> {
+    if obj.is_none() {
+        return Ok(CenterZ::AtStart);
+    }
+    if let Ok(s) = obj.cast::<PyString>() {
+        return if s.to_str()? == "free" {
+            Ok(CenterZ::Free)
+        } else {
+            Err(PyValueError::new_err(format!(
+                "center_z: expected None, a number or \"free\", got {}",
+                repr(obj)
+            )))
         };
-        let (mut lo, mut hi) = (lo, hi);
-        for (k, part) in self.parts.iter().enumerate() {
-            if let Some(v) = part {
-                let half = if k < 2 { 0 } else { 3 };
-                let dst = if k % 2 == 0 { &mut lo } else { &mut hi };
-                dst[half..half + 3].copy_from_slice(v);
+    }
+    let z = real("center_z", obj)?;
+    if !z.is_finite() {
+        return Err(PyValueError::new_err(format!(
+            "center_z: must be finite, got {z}"
+        )));
+    }
+    Ok(CenterZ::Fixed(z))
+}
+
+impl PyConstraints {
+    fn set(&mut self, name: &str, v: &Bound<'_, PyAny>) -> PyResult<()> {
+        match name {
+            "center_z" => self.center_z = center_z(v)?,
+            "center_bounds" => self.center = bounds_pair(name, v)?,
+            "direction_bounds" => self.direction = bounds_pair(name, v)?,
+            "equality" => self.eq = rows_pair(name, v)?,
+            "inequalities" => self.ineq = rows_pair(name, v)?,
+            _ => {
+                return Err(PyTypeError::new_err(format!(
+                    "PlanConstraints: unknown field {name:?} (the fields are {})",
+                    CONSTRAINT_FIELDS.join(", ")
+                )))
             }
         }
-        let b = &self.eq_b[pick_len(self.eq_b.len(), i)];
-        let mut eq: Vec<([f64; 6], f64)> = self
-            .eq_rows
-            .iter()
-            .copied()
-            .zip(b.iter().copied())
-            .collect();
-        if self.fix_z_at_x0 {
-            eq.push(fix_z_row(x0[2]));
+        Ok(())
+    }
+
+    fn with(base: &PyConstraints, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        let mut c = base.clone();
+        for (k, v) in kwarg_items(kwargs)? {
+            c.set(&k, &v)?;
         }
-        if let Some(z) = self.center_z {
-            eq.push(fix_z_row(z));
+        // Rows and bounds are checked now (zero rows, bad scaling, +inf lower bounds), with the
+        // default box's half standing in for a half not given.
+        c.build(&[[0.0; 3]], &[0.0; 6]).map_err(to_py)?;
+        Ok(c)
+    }
+
+    /// The constraints of one problem (its surface and start fill the defaults).
+    fn build(&self, points: &[[f64; 3]], x0: &[f64; 6]) -> crate::Result<Constraints> {
+        let (mut lo, mut hi) = if self.center.is_some() && self.direction.is_some() {
+            ([0.0; 6], [0.0; 6])
+        } else {
+            default_box(points)
+        };
+        if let Some((l, h)) = self.center {
+            lo[..3].copy_from_slice(&l);
+            hi[..3].copy_from_slice(&h);
         }
-        Constraints::new(lo, hi, &eq, &self.ineq).map_err(to_py)
+        if let Some((l, h)) = self.direction {
+            lo[3..].copy_from_slice(&l);
+            hi[3..].copy_from_slice(&h);
+        }
+        let mut eq: Vec<([f64; 6], f64)> = self.eq.clone().unwrap_or_default();
+        match self.center_z {
+            CenterZ::AtStart if self.eq.is_none() => eq.push(fix_z_row(x0[2])),
+            CenterZ::Fixed(z) => eq.push(fix_z_row(z)),
+            _ => {}
+        }
+        let ineq: &[([f64; 6], f64)] = self.ineq.as_deref().unwrap_or(&[]);
+        Constraints::new(lo, hi, &eq, ineq)
+    }
+
+    fn get<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
+        let none = || py.None().into_bound(py);
+        let bounds = |b: &Bounds3| -> PyResult<Bound<'py, PyAny>> {
+            Ok(match b {
+                None => none(),
+                Some((l, h)) => (PyArray1::from_slice(py, l), PyArray1::from_slice(py, h))
+                    .into_pyobject(py)?
+                    .into_any(),
+            })
+        };
+        let rows = |r: &Option<Vec<([f64; 6], f64)>>| -> PyResult<Bound<'py, PyAny>> {
+            Ok(match r {
+                None => none(),
+                Some(r) => {
+                    let a: Vec<f64> = r.iter().flat_map(|(a, _)| *a).collect();
+                    let a = Array2::from_shape_vec((r.len(), 6), a)
+                        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+                    let b: Vec<f64> = r.iter().map(|(_, b)| *b).collect();
+                    (a.into_pyarray(py), PyArray1::from_vec(py, b))
+                        .into_pyobject(py)?
+                        .into_any()
+                }
+            })
+        };
+        Ok(Some(match name {
+            "center_z" => match self.center_z {
+                CenterZ::AtStart => none(),
+                CenterZ::Fixed(z) => z.into_pyobject(py)?.into_any(),
+                CenterZ::Free => PyString::new(py, "free").into_any(),
+            },
+            "center_bounds" => bounds(&self.center)?,
+            "direction_bounds" => bounds(&self.direction)?,
+            "equality" => rows(&self.eq)?,
+            "inequalities" => rows(&self.ineq)?,
+            _ => return Ok(None),
+        }))
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn settings(
-    mode: &str,
-    tol: f64,
-    gtol: f64,
-    max_iter: usize,
-    recover: bool,
-    max_restarts: usize,
-    coarse: bool,
-) -> PyResult<Settings> {
-    let s = Settings {
-        mode: Mode::parse(mode).map_err(to_py)?,
-        tol,
-        gtol,
-        max_iter,
-        recover,
-        max_restarts,
-        coarse,
-        ..Settings::default()
-    };
-    s.validate().map_err(to_py)?;
-    Ok(s)
+#[pymethods]
+impl PyConstraints {
+    #[new]
+    #[pyo3(signature = (**kwargs))]
+    fn new(kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        Self::with(&PyConstraints::default(), kwargs)
+    }
+
+    /// A copy with the fields given changed (checked like the constructor).
+    #[pyo3(signature = (**kwargs))]
+    fn replace(&self, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        Self::with(self, kwargs)
+    }
+
+    /// The field names.
+    #[classattr]
+    fn _fields(py: Python<'_>) -> PyResult<Bound<'_, PyTuple>> {
+        PyTuple::new(py, CONSTRAINT_FIELDS)
+    }
+
+    fn __getattr__<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
+        self.get(py, name)?
+            .ok_or_else(|| pyo3::exceptions::PyAttributeError::new_err(name.to_string()))
+    }
+
+    fn __dir__(&self) -> Vec<&'static str> {
+        let mut v = CONSTRAINT_FIELDS.to_vec();
+        v.extend(["replace", "to_dict", "_fields"]);
+        v
+    }
+
+    /// The fields as a dict.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for f in CONSTRAINT_FIELDS {
+            d.set_item(f, self.get(py, f)?)?;
+        }
+        Ok(d)
+    }
+
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        let mut parts = Vec::new();
+        for f in CONSTRAINT_FIELDS {
+            if let Some(v) = self.get(py, f)? {
+                if !v.is_none() {
+                    parts.push(format!("{f}={}", repr(&v)));
+                }
+            }
+        }
+        Ok(format!("PlanConstraints({})", parts.join(", ")))
+    }
 }
 
-fn result_dict<'py>(py: Python<'py>, r: &PlanResult) -> PyResult<Bound<'py, PyDict>> {
-    let d = PyDict::new(py);
-    d.set_item(intern!(py, "x"), r.x.to_vec().into_pyarray(py))?;
-    d.set_item(intern!(py, "status"), r.status.name())?;
-    d.set_item(intern!(py, "status_code"), r.status.code())?;
-    d.set_item(intern!(py, "success"), r.success)?;
-    d.set_item(intern!(py, "message"), r.message.clone())?;
-    d.set_item(intern!(py, "nit"), r.nit)?;
-    d.set_item(intern!(py, "nfev"), r.nfev)?;
-    d.set_item(intern!(py, "cost"), r.cost)?;
-    d.set_item(intern!(py, "grad_norm"), r.grad_norm)?;
-    d.set_item(intern!(py, "constraint_violation"), r.constraint_violation)?;
-    d.set_item(intern!(py, "flat_cost"), r.flat_cost)?;
-    d.set_item(intern!(py, "restarts"), r.restarts)?;
-    d.set_item(intern!(py, "qp_solves"), r.qp_solves)?;
-    d.set_item(intern!(py, "time_s"), r.time_s)?;
-    Ok(d)
+// ----------------------------------------------------------------------------------------
+// PlanResult
+
+const RESULT_KEYS: [&str; 14] = [
+    "x",
+    "status",
+    "status_code",
+    "success",
+    "message",
+    "nit",
+    "nfev",
+    "cost",
+    "grad_norm",
+    "constraint_violation",
+    "flat_cost",
+    "restarts",
+    "qp_solves",
+    "time_s",
+];
+
+/// `cavityplan.planning.PlanStatus` members by code (imported on first use).
+fn status_member<'py>(py: Python<'py>, code: i32) -> PyResult<Bound<'py, PyAny>> {
+    static MEMBERS: PyOnceLock<Vec<Py<PyAny>>> = PyOnceLock::new();
+    let members = MEMBERS.get_or_try_init(py, || -> PyResult<Vec<Py<PyAny>>> {
+        static CLS: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+        let cls = CLS.import(py, "cavityplan.planning", "PlanStatus")?;
+        (0..7)
+            .map(|c| cls.call1((c,)).map(|m| m.unbind()))
+            .collect()
+    })?;
+    usize::try_from(code)
+        .ok()
+        .and_then(|c| members.get(c))
+        .map(|m| m.bind(py).clone())
+        .ok_or_else(|| PyRuntimeError::new_err(format!("unknown planner status code {code}")))
 }
 
-/// plan(pre_points, targets, net, x0, lower=None, upper=None, eq_a=None, eq_b=None, ineq_a=None,
-/// ineq_b=None, fix_z_at_x0=False, center_z=None, ...) -> dict
+/// Result of `plan` / `plan_many`, in the style of scipy's `OptimizeResult`: every field is an
+/// attribute and an item (`r.x`, `r["x"]`, `keys()`, `items()`, `dict(r)`).
+///
+/// Fields:
+///
+/// * x (6,): X = (p_c, v_c). Satisfies every constraint to 1e-10; NaN when the constraints are
+///   infeasible. `center`, `direction`: views of x[:3] (mm) and x[3:].
+/// * success: True only when the convergence test holds at a point off the no-crater plateau.
+/// * status: a `cavityplan.PlanStatus` (IntEnum, 0 = CONVERGED; see its members); `status_code`
+///   is int(status). `message` says in words what ended the plan (which limit, when a limit).
+/// * nit: iterations over all runs (first run and restarts), <= max_iter.
+/// * nfev: evaluations of F with J^T J and J^T r, in full-cloud passes.
+/// * cost: F(x) (mm^2). grad_norm: norm of the projected gradient of F at x.
+/// * constraint_violation: max(|A1 x + b1|, max(A x + b, 0)).
+/// * flat_cost: sum |p_k - q*_k|^2, the cost of predicting no crater (the plateau level).
+/// * restarts: restarts the recovery used. qp_solves: step QPs solved by Clarabel.
+/// * time_s: wall time of the solve in the core (s).
+/// * iterates (n, 6), only with trace=True: every accepted point of every run.
+#[pyclass(name = "PlanResult", module = "cavityplan", frozen)]
+pub struct PyPlanResult {
+    r: PlanResult,
+    x: Py<PyArray1<f64>>,
+    iterates: Option<Py<PyArray2<f64>>>,
+}
+
+impl PyPlanResult {
+    fn new(py: Python<'_>, r: PlanResult, iterates: Option<Vec<[f64; 6]>>) -> PyResult<Self> {
+        let x = PyArray1::from_slice(py, &r.x).unbind();
+        let iterates = match iterates {
+            None => None,
+            Some(its) => {
+                let k = its.len();
+                let a = Array2::from_shape_vec((k, 6), its.into_iter().flatten().collect())
+                    .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+                Some(a.into_pyarray(py).unbind())
+            }
+        };
+        Ok(PyPlanResult { r, x, iterates })
+    }
+
+    fn key_list(&self) -> Vec<&'static str> {
+        let mut k = RESULT_KEYS.to_vec();
+        if self.iterates.is_some() {
+            k.push("iterates");
+        }
+        k
+    }
+
+    fn item<'py>(&self, py: Python<'py>, key: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
+        let r = &self.r;
+        Ok(Some(match key {
+            "x" => self.x.bind(py).clone().into_any(),
+            "status" => status_member(py, r.status.code())?,
+            "status_code" => r.status.code().into_pyobject(py)?.into_any(),
+            "success" => PyBool::new(py, r.success).to_owned().into_any(),
+            "message" => PyString::new(py, &r.message).into_any(),
+            "nit" => r.nit.into_pyobject(py)?.into_any(),
+            "nfev" => r.nfev.into_pyobject(py)?.into_any(),
+            "cost" => r.cost.into_pyobject(py)?.into_any(),
+            "grad_norm" => r.grad_norm.into_pyobject(py)?.into_any(),
+            "constraint_violation" => r.constraint_violation.into_pyobject(py)?.into_any(),
+            "flat_cost" => r.flat_cost.into_pyobject(py)?.into_any(),
+            "restarts" => r.restarts.into_pyobject(py)?.into_any(),
+            "qp_solves" => r.qp_solves.into_pyobject(py)?.into_any(),
+            "time_s" => r.time_s.into_pyobject(py)?.into_any(),
+            "iterates" => match &self.iterates {
+                Some(a) => a.bind(py).clone().into_any(),
+                None => return Ok(None),
+            },
+            _ => return Ok(None),
+        }))
+    }
+
+    fn x_slice<'py>(&self, py: Python<'py>, lo: isize, hi: isize) -> PyResult<Bound<'py, PyAny>> {
+        self.x
+            .bind(py)
+            .get_item(pyo3::types::PySlice::new(py, lo, hi, 1))
+    }
+}
+
+#[pymethods]
+impl PyPlanResult {
+    #[getter]
+    fn x<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        self.x.bind(py).clone()
+    }
+    /// x[:3], the spot centre p_c (mm), a view of x.
+    #[getter]
+    fn center<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.x_slice(py, 0, 3)
+    }
+    /// x[3:], the incident vector v_c, a view of x.
+    #[getter]
+    fn direction<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.x_slice(py, 3, 6)
+    }
+    #[getter]
+    fn status<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        status_member(py, self.r.status.code())
+    }
+    #[getter]
+    fn status_code(&self) -> i32 {
+        self.r.status.code()
+    }
+    #[getter]
+    fn success(&self) -> bool {
+        self.r.success
+    }
+    #[getter]
+    fn message(&self) -> &str {
+        &self.r.message
+    }
+    #[getter]
+    fn nit(&self) -> usize {
+        self.r.nit
+    }
+    #[getter]
+    fn nfev(&self) -> f64 {
+        self.r.nfev
+    }
+    #[getter]
+    fn cost(&self) -> f64 {
+        self.r.cost
+    }
+    #[getter]
+    fn grad_norm(&self) -> f64 {
+        self.r.grad_norm
+    }
+    #[getter]
+    fn constraint_violation(&self) -> f64 {
+        self.r.constraint_violation
+    }
+    #[getter]
+    fn flat_cost(&self) -> f64 {
+        self.r.flat_cost
+    }
+    #[getter]
+    fn restarts(&self) -> usize {
+        self.r.restarts
+    }
+    #[getter]
+    fn qp_solves(&self) -> usize {
+        self.r.qp_solves
+    }
+    #[getter]
+    fn time_s(&self) -> f64 {
+        self.r.time_s
+    }
+    /// Every accepted point of every run (n, 6); only with trace=True (else AttributeError).
+    #[getter]
+    fn iterates<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        match &self.iterates {
+            Some(a) => Ok(a.bind(py).clone()),
+            None => Err(pyo3::exceptions::PyAttributeError::new_err(
+                "iterates (pass trace=True to plan)",
+            )),
+        }
+    }
+
+    fn __getitem__<'py>(
+        &self,
+        py: Python<'py>,
+        key: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let found = match key.cast::<PyString>() {
+            Ok(s) => self.item(py, s.to_str()?)?,
+            Err(_) => None,
+        };
+        found.ok_or_else(|| PyKeyError::new_err(key.clone().unbind()))
+    }
+
+    fn __contains__(&self, key: &Bound<'_, PyAny>) -> PyResult<bool> {
+        Ok(match key.cast::<PyString>() {
+            Ok(s) => self.key_list().contains(&s.to_str()?),
+            Err(_) => false,
+        })
+    }
+
+    fn __len__(&self) -> usize {
+        self.key_list().len()
+    }
+
+    fn __iter__<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(PyList::new(py, self.key_list())?.try_iter()?.into_any())
+    }
+
+    fn keys(&self) -> Vec<&'static str> {
+        self.key_list()
+    }
+
+    fn values<'py>(&self, py: Python<'py>) -> PyResult<Vec<Bound<'py, PyAny>>> {
+        let mut out = Vec::new();
+        for k in self.key_list() {
+            out.extend(self.item(py, k)?);
+        }
+        Ok(out)
+    }
+
+    fn items<'py>(&self, py: Python<'py>) -> PyResult<Vec<(&'static str, Bound<'py, PyAny>)>> {
+        let mut out = Vec::new();
+        for k in self.key_list() {
+            if let Some(v) = self.item(py, k)? {
+                out.push((k, v));
+            }
+        }
+        Ok(out)
+    }
+
+    #[pyo3(signature = (key, default = None))]
+    fn get<'py>(
+        &self,
+        py: Python<'py>,
+        key: &Bound<'py, PyAny>,
+        default: Option<Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let found = match key.cast::<PyString>() {
+            Ok(s) => self.item(py, s.to_str()?)?,
+            Err(_) => None,
+        };
+        Ok(found
+            .or(default)
+            .unwrap_or_else(|| py.None().into_bound(py)))
+    }
+
+    /// The fields as a plain dict (x and iterates are the same arrays).
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for (k, v) in self.items(py)? {
+            d.set_item(k, v)?;
+        }
+        Ok(d)
+    }
+
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        let keys = self.key_list();
+        let w = keys.iter().map(|k| k.len()).max().unwrap_or(0) + 1;
+        let mut lines = Vec::new();
+        for k in keys {
+            if let Some(v) = self.item(py, k)? {
+                lines.push(format!("{k:>w$}: {}", repr(&v)));
+            }
+        }
+        Ok(lines.join("\n"))
+    }
+}
+
+// ----------------------------------------------------------------------------------------
+// plan, plan_many
+
+/// plan(pre_points (M, 3), targets (M, 3), net, x0 (6,), constraints=None, settings=None,
+/// trace=False) -> PlanResult
 #[pyfunction]
-#[pyo3(signature = (pre_points, targets, net, x0, lower = None, upper = None, eq_a = None,
-    eq_b = None, ineq_a = None, ineq_b = None, fix_z_at_x0 = false, center_z = None,
-    mode = "free", tol = 1e-10, gtol = 1e-10, max_iter = 100, recover = true, max_restarts = 6,
-    coarse = true, trace = false, center_lower = None, center_upper = None,
-    direction_lower = None, direction_upper = None))]
+#[pyo3(signature = (pre_points, targets, net, x0, constraints = None, settings = None, trace = false))]
 #[allow(clippy::too_many_arguments)]
 fn plan<'py>(
     py: Python<'py>,
-    pre_points: PyReadonlyArrayDyn<'py, f64>,
-    targets: PyReadonlyArrayDyn<'py, f64>,
+    pre_points: &Bound<'py, PyAny>,
+    targets: &Bound<'py, PyAny>,
     net: &PyDepthNet,
-    x0: PyReadonlyArrayDyn<'py, f64>,
-    lower: OptArr<'py>,
-    upper: OptArr<'py>,
-    eq_a: OptArr<'py>,
-    eq_b: OptArr<'py>,
-    ineq_a: OptArr<'py>,
-    ineq_b: OptArr<'py>,
-    fix_z_at_x0: bool,
-    center_z: Option<f64>,
-    mode: &str,
-    tol: f64,
-    gtol: f64,
-    max_iter: usize,
-    recover: bool,
-    max_restarts: usize,
-    coarse: bool,
+    x0: &Bound<'py, PyAny>,
+    constraints: Option<Bound<'py, PyConstraints>>,
+    settings: Option<Bound<'py, PySettings>>,
     trace: bool,
-    center_lower: OptArr<'py>,
-    center_upper: OptArr<'py>,
-    direction_lower: OptArr<'py>,
-    direction_upper: OptArr<'py>,
-) -> PyResult<Bound<'py, PyDict>> {
-    let pts = points("pre_points", &pre_points)?;
-    let tgs = points("targets", &targets)?;
-    let x = vector::<6>("x0", &x0)?;
-    let mut sp = spec(
-        1,
-        &lower,
-        &upper,
-        &eq_a,
-        &eq_b,
-        &ineq_a,
-        &ineq_b,
-        fix_z_at_x0,
-        center_z,
-    )?;
-    sp.parts = parts([
-        &center_lower,
-        &center_upper,
-        &direction_lower,
-        &direction_upper,
-    ])?;
-    let cons = sp.build(0, &pts, &x)?;
-    let st = settings(mode, tol, gtol, max_iter, recover, max_restarts, coarse)?;
+) -> PyResult<PyPlanResult> {
+    let pa = any_array("pre_points", pre_points)?;
+    let ta = any_array("targets", targets)?;
+    let xa = any_array("x0", x0)?;
+    // Shapes here; finiteness of the points in Problem::new (one pass each), naming them.
+    let pts = rows("pre_points", &pa)?;
+    let tgs = rows("targets", &ta)?;
+    let x = vector::<6>("x0", &xa)?;
+    let default_st;
+    let st = match &settings {
+        Some(s) => &s.get().inner,
+        None => {
+            default_st = Settings::default();
+            &default_st
+        }
+    };
+    let default_cons;
+    let c = match &constraints {
+        Some(c) => c.get(),
+        None => {
+            default_cons = PyConstraints::default();
+            &default_cons
+        }
+    };
     let n = &net.inner;
     let (res, iterates) = detached(py, || {
-        let problem = Problem::new(&pts, &tgs, n, &cons)?;
-        let mut its: Vec<[f64; 6]> = Vec::new();
-        let res = if trace {
-            let mut obs = |x: &[f64; 6]| its.push(*x);
-            planner::plan_observed(&problem, &x, &st, Some(&mut obs))?
-        } else {
-            planner::plan(&problem, &x, &st)?
+        // The points first (their mean places the default box), then the constraints.
+        check_correspondences(&pts, &tgs)?;
+        let cons = c.build(&pts, &x)?;
+        let problem = Problem {
+            points: &pts,
+            targets: &tgs,
+            net: n,
+            constraints: &cons,
         };
-        Ok((res, its))
+        if trace {
+            let mut its: Vec<[f64; 6]> = Vec::new();
+            let mut obs = |x: &[f64; 6]| its.push(*x);
+            let res = planner::plan_observed(&problem, &x, st, Some(&mut obs))?;
+            Ok((res, Some(its)))
+        } else {
+            Ok((planner::plan(&problem, &x, st)?, None))
+        }
     })?;
-    let d = result_dict(py, &res)?;
-    if trace {
-        let k = iterates.len();
-        let a = Array2::from_shape_vec((k, 6), iterates.into_iter().flatten().collect())
-            .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
-        d.set_item(intern!(py, "iterates"), a.into_pyarray(py))?;
-    }
-    Ok(d)
+    PyPlanResult::new(py, res, iterates)
 }
 
-/// (N, M, 3) or (M, 3) as N point sets (N given, or taken from the array).
+/// (N, M, 3) or (M, 3) as N point sets (shapes checked here, finiteness in Problem::new).
 fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f64; 3]>>> {
     let v = a.as_array();
     match v.ndim() {
-        2 => Ok(vec![points(arg, a)?.into_owned()]),
+        2 => Ok(vec![rows(arg, a)?.into_owned()]),
         3 => {
             let sh = v.shape();
             if sh[2] != 3 || sh[1] == 0 {
@@ -344,21 +927,9 @@ fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f
                     "{arg}: expected (N, M, 3) with M >= 1, got {sh:?}"
                 )));
             }
-            let mut out = Vec::with_capacity(sh[0]);
-            for (n, set) in v.outer_iter().enumerate() {
-                let mut pts = Vec::with_capacity(sh[1]);
-                for (k, r) in set.outer_iter().enumerate() {
-                    let p = [r[0], r[1], r[2]];
-                    if p.iter().any(|x| !x.is_finite()) {
-                        return Err(PyValueError::new_err(format!(
-                            "{arg}: set {n} row {k} holds a non-finite value {p:?}"
-                        )));
-                    }
-                    pts.push(p);
-                }
-                out.push(pts);
-            }
-            Ok(out)
+            Ok(v.outer_iter()
+                .map(|set| set.outer_iter().map(|r| [r[0], r[1], r[2]]).collect())
+                .collect())
         }
         _ => Err(PyValueError::new_err(format!(
             "{arg}: expected (M, 3) or (N, M, 3), got {:?}",
@@ -367,42 +938,35 @@ fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f
     }
 }
 
-/// plan_many(pre_points (M,3)|(N,M,3), targets (M,3)|(N,M,3), net, x0 (6,)|(N,6), ...) -> [dict]
-/// Bounds may be (6,) or (N, 6), equality offsets (k,) or (N, k); the rest is shared.
+fn pick(len: usize, i: usize) -> usize {
+    if len == 1 {
+        0
+    } else {
+        i
+    }
+}
+
+/// plan_many(pre_points (M,3)|(N,M,3), targets (M,3)|(N,M,3), net, x0 (6,)|(N,6),
+/// constraints=None, settings=None) -> [PlanResult]. The constraints are shared; their
+/// defaults (the box, p_c,z at x0[2]) follow each problem.
 #[pyfunction]
-#[pyo3(signature = (pre_points, targets, net, x0, lower = None, upper = None, eq_a = None,
-    eq_b = None, ineq_a = None, ineq_b = None, fix_z_at_x0 = false, center_z = None,
-    mode = "free", tol = 1e-10, gtol = 1e-10, max_iter = 100, recover = true, max_restarts = 6,
-    coarse = true))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (pre_points, targets, net, x0, constraints = None, settings = None))]
 fn plan_many<'py>(
     py: Python<'py>,
-    pre_points: PyReadonlyArrayDyn<'py, f64>,
-    targets: PyReadonlyArrayDyn<'py, f64>,
+    pre_points: &Bound<'py, PyAny>,
+    targets: &Bound<'py, PyAny>,
     net: &PyDepthNet,
-    x0: PyReadonlyArrayDyn<'py, f64>,
-    lower: OptArr<'py>,
-    upper: OptArr<'py>,
-    eq_a: OptArr<'py>,
-    eq_b: OptArr<'py>,
-    ineq_a: OptArr<'py>,
-    ineq_b: OptArr<'py>,
-    fix_z_at_x0: bool,
-    center_z: Option<f64>,
-    mode: &str,
-    tol: f64,
-    gtol: f64,
-    max_iter: usize,
-    recover: bool,
-    max_restarts: usize,
-    coarse: bool,
-) -> PyResult<Vec<Bound<'py, PyDict>>> {
-    let ps = point_sets("pre_points", &pre_points)?;
-    let ts = point_sets("targets", &targets)?;
-    let xv = x0.as_array();
-    let xs: Vec<[f64; 6]> = match xv.ndim() {
-        1 => vec![vector::<6>("x0", &x0)?],
-        2 if xv.shape()[1] == 6 => {
+    x0: &Bound<'py, PyAny>,
+    constraints: Option<Bound<'py, PyConstraints>>,
+    settings: Option<Bound<'py, PySettings>>,
+) -> PyResult<Vec<PyPlanResult>> {
+    let ps = point_sets("pre_points", &any_array("pre_points", pre_points)?)?;
+    let ts = point_sets("targets", &any_array("targets", targets)?)?;
+    let x0a = any_array("x0", x0)?;
+    let xv = x0a.as_array();
+    let xs: Vec<[f64; 6]> = match xv.shape() {
+        [6] => vec![vector::<6>("x0", &x0a)?],
+        [_, 6] => {
             let mut out = Vec::new();
             for (i, r) in xv.outer_iter().enumerate() {
                 let x = [r[0], r[1], r[2], r[3], r[4], r[5]];
@@ -415,10 +979,9 @@ fn plan_many<'py>(
             }
             out
         }
-        _ => {
+        sh => {
             return Err(PyValueError::new_err(format!(
-                "x0: expected (6,) or (N, 6), got {:?}",
-                xv.shape()
+                "x0: expected (6,) or (N, 6), got {sh:?}"
             )))
         }
     };
@@ -437,85 +1000,100 @@ fn plan_many<'py>(
             )));
         }
     }
-    let sp = spec(
-        n,
-        &lower,
-        &upper,
-        &eq_a,
-        &eq_b,
-        &ineq_a,
-        &ineq_b,
-        fix_z_at_x0,
-        center_z,
-    )?;
-    let mut cons = Vec::with_capacity(n);
-    for i in 0..n {
-        cons.push(sp.build(i, &ps[pick_len(ps.len(), i)], &xs[pick_len(xs.len(), i)])?);
-    }
-    let st = settings(mode, tol, gtol, max_iter, recover, max_restarts, coarse)?;
+    let st = settings
+        .as_ref()
+        .map(|s| s.get().inner.clone())
+        .unwrap_or_default();
+    let c = constraints
+        .as_ref()
+        .map(|c| c.get().clone())
+        .unwrap_or_default();
     let net_ref = &net.inner;
     let results = detached(py, || {
-        let mut jobs = Vec::with_capacity(n);
         for i in 0..n {
-            let problem = Problem::new(
-                &ps[pick_len(ps.len(), i)],
-                &ts[pick_len(ts.len(), i)],
-                net_ref,
-                &cons[i],
-            )?;
+            check_correspondences(&ps[pick(ps.len(), i)], &ts[pick(ts.len(), i)])?;
+        }
+        let mut cons = Vec::with_capacity(n);
+        for i in 0..n {
+            cons.push(c.build(&ps[pick(ps.len(), i)], &xs[pick(xs.len(), i)])?);
+        }
+        let mut jobs = Vec::with_capacity(n);
+        for (i, ci) in cons.iter().enumerate() {
+            let problem = Problem {
+                points: &ps[pick(ps.len(), i)],
+                targets: &ts[pick(ts.len(), i)],
+                net: net_ref,
+                constraints: ci,
+            };
             jobs.push(Job {
                 problem,
-                x0: xs[pick_len(xs.len(), i)],
+                x0: xs[pick(xs.len(), i)],
             });
         }
         planner::plan_many(&jobs, &st)
             .into_iter()
             .collect::<crate::Result<Vec<_>>>()
     })?;
-    results.iter().map(|r| result_dict(py, r)).collect()
+    results
+        .into_iter()
+        .map(|r| PyPlanResult::new(py, r, None))
+        .collect()
 }
 
-fn pick_len(len: usize, i: usize) -> usize {
-    if len == 1 {
-        0
-    } else {
-        i
-    }
-}
+// ----------------------------------------------------------------------------------------
+// damped_step (tests of the QP step)
 
-/// (w,) or (N, w) rows; `allow_inf` admits +-inf (bounds), NaN is always rejected. A (w,)
-/// array is shared by the whole batch; w = 0 gives one empty row.
-fn batch_rows(
+/// (k, 6) rows and (k,) offsets, finite, naming `arg`.
+fn explicit_rows(
     arg: &str,
     a: &PyReadonlyArrayDyn<'_, f64>,
-    w: usize,
-    n: usize,
-    allow_inf: bool,
-) -> PyResult<Vec<Vec<f64>>> {
-    let v = a.as_array();
-    let rows: Vec<Vec<f64>> = match v.ndim() {
-        1 if v.len() == w => vec![v.iter().copied().collect()],
-        2 if v.shape()[1] == w && v.shape()[0] == n => v
-            .outer_iter()
-            .map(|r| r.iter().copied().collect())
-            .collect(),
-        _ => {
+    b: &PyReadonlyArrayDyn<'_, f64>,
+) -> PyResult<Vec<([f64; 6], f64)>> {
+    let (av, bv) = (a.as_array(), b.as_array());
+    let k = match av.shape() {
+        [k, 6] => *k,
+        sh => {
             return Err(PyValueError::new_err(format!(
-                "{arg}: expected ({w},) or ({n}, {w}), got {:?}",
-                v.shape()
+                "{arg}: expected (k, 6), got {sh:?}"
             )))
         }
     };
-    for r in &rows {
-        if r.iter()
-            .any(|x| x.is_nan() || (!allow_inf && !x.is_finite()))
-        {
+    if bv.shape() != [k] {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected ({k},) to match its matrix, got {:?}",
+            bv.shape()
+        )));
+    }
+    let flat: Vec<f64> = av.iter().copied().collect();
+    let mut out = Vec::with_capacity(k);
+    for (i, (r, bi)) in flat.chunks_exact(6).zip(bv.iter().copied()).enumerate() {
+        let row = [r[0], r[1], r[2], r[3], r[4], r[5]];
+        if row.iter().any(|x| !x.is_finite()) || !bi.is_finite() {
             return Err(PyValueError::new_err(format!(
-                "{arg}: contains a non-finite value"
+                "{arg}: row {i} holds a non-finite value"
             )));
         }
+        out.push((row, bi));
     }
-    Ok(rows)
+    Ok(out)
+}
+
+/// A (6,) bound vector: NaN rejected, +-inf allowed.
+fn bound6(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; 6]> {
+    let v = a.as_array();
+    if v.shape() != [6] {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (6,), got {:?}",
+            v.shape()
+        )));
+    }
+    let out = [v[0], v[1], v[2], v[3], v[4], v[5]];
+    if out.iter().any(|x| x.is_nan()) {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: contains NaN (use +-inf for no bound)"
+        )));
+    }
+    Ok(out)
 }
 
 /// damped_step(pre_points, targets, net, x, lower, upper, eq_a, eq_b, ineq_a, ineq_b, lam) -> dict
@@ -536,21 +1114,18 @@ fn damped_step<'py>(
     ineq_b: PyReadonlyArrayDyn<'py, f64>,
     lam: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let pts = points("pre_points", &pre_points)?;
-    let tgs = points("targets", &targets)?;
+    let pts = rows("pre_points", &pre_points)?;
+    let tgs = rows("targets", &targets)?;
     let xv = vector::<6>("x", &x)?;
-    let sp = spec(
-        1,
-        &Some(lower),
-        &Some(upper),
-        &Some(eq_a),
-        &Some(eq_b),
-        &Some(ineq_a),
-        &Some(ineq_b),
-        false,
-        None,
-    )?;
-    let cons = sp.build(0, &pts, &xv)?;
+    let eq = explicit_rows("equality", &eq_a, &eq_b)?;
+    let ineq = explicit_rows("inequalities", &ineq_a, &ineq_b)?;
+    let cons = Constraints::new(
+        bound6("lower", &lower)?,
+        bound6("upper", &upper)?,
+        &eq,
+        &ineq,
+    )
+    .map_err(to_py)?;
     let n = &net.inner;
     let step = detached(py, || {
         let problem = Problem::new(&pts, &tgs, n, &cons)?;
@@ -568,6 +1143,9 @@ fn damped_step<'py>(
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PySettings>()?;
+    m.add_class::<PyConstraints>()?;
+    m.add_class::<PyPlanResult>()?;
     m.add_function(wrap_pyfunction!(plan, m)?)?;
     m.add_function(wrap_pyfunction!(plan_many, m)?)?;
     m.add_function(wrap_pyfunction!(damped_step, m)?)?;

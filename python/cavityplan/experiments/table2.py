@@ -241,7 +241,7 @@ def run_protocol(model, protocol: str = "paper", seed: int = 0, pre_points=None,
                 "error": err,
                 "success": err <= SUCCESS_TOL,
                 "solver_success": bool(r.success),
-                "status": r.status,
+                "status": str(r.status),  # the PlanStatus name ("converged"), as before
                 "nit": int(r.nit),
                 "nfev": float(r.nfev),
                 "cost": float(r.cost),
