@@ -257,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .resection_cli import add_parsers as _add_resection_parsers
 
     _add_resection_parsers(sub)  # simulate-resection, fire, score
+    from .pipeline_cli import add_parsers as _add_pipeline_parsers
+
+    _add_pipeline_parsers(sub)  # tuples, fit, predict, plan (a lab's own data)
     from .experiments.resection import build_arg_parser as _study_args
 
     rs = sub.add_parser(
