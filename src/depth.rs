@@ -119,6 +119,10 @@ pub struct DepthNet {
     /// Absorption length l of the slope term, mm (>= 0; 0 = the paper's flat model).
     #[serde(default)]
     absorption_length: f64,
+    /// Lateral scale over which a composed prediction averages the surface slope that sets
+    /// cos theta (mm, >= 0; 0 = node-scale normals). Used by `resection::predict` only.
+    #[serde(default)]
+    normal_scale: f64,
     // Derived once: x = sx * s + ox and d = dy * y + oy.
     #[serde(skip)]
     sx: f64,
@@ -193,6 +197,7 @@ impl DepthNet {
             s_range,
             d_range,
             absorption_length: 0.0,
+            normal_scale: 0.0,
             sx,
             ox: -s_range[0] * sx - 1.0,
             dy,
@@ -295,6 +300,28 @@ impl DepthNet {
     /// Absorption length of the slope term, mm (0 = no slope term).
     pub fn absorption_length(&self) -> f64 {
         self.absorption_length
+    }
+
+    /// The same network with the lateral scale `sigma` (mm, finite, >= 0) over which a
+    /// composed prediction (`resection::predict::compose`) averages the surface slope before
+    /// taking cos theta: the deposited energy spreads sideways by heat conduction, so the
+    /// fluence per area a point receives follows the tilt of the surface at that scale
+    /// (`docs/slope-model.md`). 0 (default, every older model file) = node-scale normals.
+    /// It does not change [`Self::depth_on_surface`].
+    pub fn with_normal_scale(mut self, sigma: f64) -> Result<Self> {
+        if !(sigma.is_finite() && (0.0..=1e3).contains(&sigma)) {
+            return Err(CoreError::arg(
+                "normal_scale_mm",
+                format!("expected a finite value in [0, 1000] (mm), got {sigma}"),
+            ));
+        }
+        self.normal_scale = sigma;
+        Ok(self)
+    }
+
+    /// Lateral scale of the slope averaging of a composed prediction, mm (0 = node scale).
+    pub fn normal_scale(&self) -> f64 {
+        self.normal_scale
     }
 
     /// Depth of cut of a shot landing on a surface at incidence cos theta (module docs):

@@ -238,7 +238,7 @@ def test_json_round_trip_is_exact(tmp_path, rng, hidden):
     with pytest.raises(FileExistsError, match="overwrite"):
         model.save(path)
     model.save(path, overwrite=True)
-    assert json.loads(path.read_text())["version"] == 2  # version 2: the slope term (issue 15)
+    assert json.loads(path.read_text())["version"] == 3  # 2: the slope term, 3: its normal scale (issue 15)
 
 
 def test_load_errors_name_file_and_field(tmp_path, rng):

@@ -76,11 +76,11 @@ def test_version_1_file_loads_with_no_slope_term(tmp_path):
     np.testing.assert_array_equal(m.depth_on_surface(s, np.full(11, 0.3))[0], DepthModel(**BASE)(s))
 
 
-def test_version_2_round_trip_and_bad_values(tmp_path):
+def test_version_3_round_trip_and_bad_values(tmp_path):
     m = DepthModel(**BASE, absorption_length_mm=0.0731)
     p = m.save(tmp_path / "m.json")
     d = json.loads(p.read_text())
-    assert d["version"] == 2 and d["absorption_length_mm"] == 0.0731
+    assert d["version"] == 3 and d["absorption_length_mm"] == 0.0731 and d["normal_scale_mm"] == 0.0
     assert DepthModel.load(p).absorption_length_mm == 0.0731
     for bad in (-0.01, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="absorption_length_mm"):
@@ -161,3 +161,47 @@ def test_predict_shots_uses_the_slope_term_on_a_tilted_plane():
     assert abs(d0 - flat(0.0)) < 1e-12
     assert abs(d1 - sloped.depth_on_surface(0.0, cos)[0]) < 1e-9
     assert d1 < d0 - 0.01
+
+
+def test_normal_scale_round_trips_and_version_2_files_load_without_it(tmp_path):
+    m = DepthModel(**BASE, absorption_length_mm=0.1, normal_scale_mm=0.17)
+    back = DepthModel.load(m.save(tmp_path / "m.json"))
+    assert back.normal_scale_mm == 0.17 and back.absorption_length_mm == 0.1
+    d = json.loads((tmp_path / "m.json").read_text())
+    d["version"] = 2  # a version-2 file has no normal scale: a stray field is not read
+    (tmp_path / "v2.json").write_text(json.dumps(d))
+    assert DepthModel.load(tmp_path / "v2.json").normal_scale_mm == 0.0
+    del d["normal_scale_mm"]
+    d["version"] = 3
+    (tmp_path / "v3.json").write_text(json.dumps(d))
+    assert DepthModel.load(tmp_path / "v3.json").normal_scale_mm == 0.0
+    for bad in (-0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="normal_scale_mm"):
+            DepthModel(**BASE, normal_scale_mm=bad)
+    d["normal_scale_mm"] = "wide"
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=r"bad\.json.*normal_scale_mm"):
+        DepthModel.load(tmp_path / "bad.json")
+
+
+def test_predict_shots_normal_scale_keeps_a_plane_and_changes_a_rough_floor():
+    from cavityplan import HeightMap, predict_shots
+
+    g = np.arange(-1.0, 1.0 + 1e-9, 0.02)
+    X, _ = np.meshgrid(g, g)
+    plane = HeightMap(g, g, 0.3 * X)
+    shot = [([0.0, 0.0, 0.0], [0.0, 0.0, -1.0], 0)]
+    node = DepthModel(**BASE, absorption_length_mm=0.15)
+    wide = DepthModel(**BASE, absorption_length_mm=0.15, normal_scale_mm=0.1)
+    a, b = predict_shots(plane, shot, [node]).z, predict_shots(plane, shot, [wide]).z
+    # On a plane the averaged slope is the plane's (away from the grid edge, where the window is cut).
+    inner = np.abs(X) < 0.8
+    np.testing.assert_allclose(a[inner], b[inner], atol=1e-12)
+    # On a rough floor the node-scale normals see steep little walls; the averaged ones do not.
+    rng = np.random.default_rng(3)
+    rough = HeightMap(g, g, 0.01 * rng.standard_normal(X.shape))
+    a, b = predict_shots(rough, shot, [node]).z, predict_shots(rough, shot, [wide]).z
+    core = (np.hypot(*np.meshgrid(g, g)) < 0.3) & inner
+    cut_node, cut_wide = float(np.mean((rough.z - a)[core])), float(np.mean((rough.z - b)[core]))
+    # node-scale: mean ln cos of slopes ~0.35 rms is ~-0.06, i.e. ~0.009 mm less cut with l = 0.15
+    assert cut_wide > cut_node + 0.004, (cut_node, cut_wide)

@@ -15,7 +15,9 @@ clamped at 0, with ``l = absorption_length_mm`` (0 = the paper's model); see
 Evaluation runs in the Rust core (``cavityplan._core.DepthNet``).
 
 File format: version 2 adds ``absorption_length_mm`` (and optional ``slope_fit``);
-version-1 files load unchanged (absorption length 0).
+version 3 adds ``normal_scale_mm`` (the lateral scale over which a composed prediction,
+:func:`cavityplan.predict_shots`, averages the surface slope; 0 = node-scale normals).
+Version-1 and -2 files load unchanged (absorption length 0 / normal scale 0).
 """
 
 from __future__ import annotations
@@ -31,9 +33,9 @@ from ._validate import as_float_array
 from .fitting import fit_network
 
 FORMAT = "cavityplan-depth-model"
-FORMAT_VERSION = 2
-#: Versions :meth:`DepthModel.from_dict` reads (1: no slope term).
-READ_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+#: Versions :meth:`DepthModel.from_dict` reads (1: no slope term; 2: no normal scale).
+READ_VERSIONS = (1, 2, 3)
 
 
 class DepthModel:
@@ -50,15 +52,20 @@ class DepthModel:
     absorption_length_mm : float
         Absorption length l of the slope term (mm, >= 0); 0 (default) is the paper's
         flat model, for which :meth:`depth_on_surface` is f(s) everywhere.
+    normal_scale_mm : float
+        Lateral scale sigma (mm, >= 0) over which :func:`cavityplan.predict_shots` averages
+        the slope of the surface a shot lands on before taking cos theta (a square window of
+        standard deviation sigma; the deposited energy spreads sideways by heat conduction).
+        0 (default) = node-scale normals. Does not change :meth:`depth_on_surface`.
 
     Raises
     ------
     ValueError
         On mismatched lengths, non-finite values, a range with max <= min or a
-        negative or non-finite ``absorption_length_mm``.
+        negative or non-finite ``absorption_length_mm`` or ``normal_scale_mm``.
     """
 
-    def __init__(self, w1, b1, w2, b2, s_range, d_range, absorption_length_mm: float = 0.0):
+    def __init__(self, w1, b1, w2, b2, s_range, d_range, absorption_length_mm: float = 0.0, normal_scale_mm: float = 0.0):
         w1 = np.atleast_1d(as_float_array("w1", w1))
         b1 = np.atleast_1d(as_float_array("b1", b1))
         w2 = np.atleast_1d(as_float_array("w2", w2))
@@ -66,8 +73,10 @@ class DepthModel:
         s_range = as_float_array("s_range", s_range, ndim=1, shape=(2,))
         d_range = as_float_array("d_range", d_range, ndim=1, shape=(2,))
         absorption_length_mm = float(as_float_array("absorption_length_mm", absorption_length_mm, ndim=0))
-        self._net = _core.DepthNet(w1, b1, w2, b2, s_range, d_range, absorption_length_mm)
+        normal_scale_mm = float(as_float_array("normal_scale_mm", normal_scale_mm, ndim=0))
+        self._net = _core.DepthNet(w1, b1, w2, b2, s_range, d_range, absorption_length_mm, normal_scale_mm)
         self.absorption_length_mm = absorption_length_mm
+        self.normal_scale_mm = normal_scale_mm
         self.w1, self.b1, self.w2, self.b2 = w1, b1, w2, b2
         self.s_range, self.d_range = s_range, d_range
         for a in (self.w1, self.b1, self.w2, self.s_range, self.d_range):
@@ -133,6 +142,7 @@ class DepthModel:
             "s_range": self.s_range.tolist(),
             "d_range": self.d_range.tolist(),
             "absorption_length_mm": self.absorption_length_mm,
+            "normal_scale_mm": self.normal_scale_mm,
         }
 
     def to_dict(self) -> dict:
@@ -183,8 +193,11 @@ class DepthModel:
         l_abs = d.get("absorption_length_mm", 0.0) if d["version"] >= 2 else 0.0
         if not _is_number(l_abs):
             raise ValueError(f"{source}: field 'absorption_length_mm' must be a number, got {json.dumps(l_abs)[:80]}")
+        sigma = d.get("normal_scale_mm", 0.0) if d["version"] >= 3 else 0.0
+        if not _is_number(sigma):
+            raise ValueError(f"{source}: field 'normal_scale_mm' must be a number, got {json.dumps(sigma)[:80]}")
         try:
-            m = cls(d["w1"], d["b1"], d["w2"], d["b2"], d["s_range"], d["d_range"], l_abs)
+            m = cls(d["w1"], d["b1"], d["w2"], d["b2"], d["s_range"], d["d_range"], l_abs, sigma)
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from None
         if "hidden" in d:
@@ -207,6 +220,8 @@ class DepthModel:
 
     def __repr__(self) -> str:
         slope = f", absorption_length_mm={self.absorption_length_mm}" if self.absorption_length_mm else ""
+        if self.normal_scale_mm:
+            slope += f", normal_scale_mm={self.normal_scale_mm}"
         return f"DepthModel(hidden={self.hidden}, s_range={self.s_range.tolist()}, d_range={self.d_range.tolist()}{slope})"
 
 

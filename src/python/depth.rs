@@ -15,7 +15,7 @@ pub struct PyDepthNet {
 #[pymethods]
 impl PyDepthNet {
     #[new]
-    #[pyo3(signature = (w1, b1, w2, b2, s_range, d_range, absorption_length_mm = 0.0))]
+    #[pyo3(signature = (w1, b1, w2, b2, s_range, d_range, absorption_length_mm = 0.0, normal_scale_mm = 0.0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         w1: PyReadonlyArrayDyn<'_, f64>,
@@ -25,6 +25,7 @@ impl PyDepthNet {
         s_range: PyReadonlyArrayDyn<'_, f64>,
         d_range: PyReadonlyArrayDyn<'_, f64>,
         absorption_length_mm: f64,
+        normal_scale_mm: f64,
     ) -> PyResult<Self> {
         guard(|| {
             let net = DepthNet::new(
@@ -36,6 +37,7 @@ impl PyDepthNet {
                 vector::<2>("d_range", &d_range)?,
             )
             .and_then(|n| n.with_absorption_length(absorption_length_mm))
+            .and_then(|n| n.with_normal_scale(normal_scale_mm))
             .map_err(to_py)?;
             Ok(PyDepthNet { inner: net })
         })
@@ -50,6 +52,12 @@ impl PyDepthNet {
     #[getter]
     fn absorption_length_mm(&self) -> f64 {
         self.inner.absorption_length()
+    }
+
+    /// Lateral scale of the slope averaging in a composed prediction, mm (0 = node scale).
+    #[getter]
+    fn normal_scale_mm(&self) -> f64 {
+        self.inner.normal_scale()
     }
 
     /// (d, dd/ds, dd/dcos_theta) elementwise for s and cos_theta of one shape.

@@ -52,6 +52,11 @@ pub trait SurfaceDepth: Sync {
     fn has_slope(&self) -> bool {
         true
     }
+    /// Lateral scale sigma (mm) over which the surface slope that sets cos theta is averaged
+    /// (0: node-scale normals). See [`compose`].
+    fn normal_scale(&self) -> f64 {
+        0.0
+    }
 }
 
 impl SurfaceDepth for DepthNet {
@@ -65,6 +70,9 @@ impl SurfaceDepth for DepthNet {
     }
     fn has_slope(&self) -> bool {
         self.absorption_length() > 0.0
+    }
+    fn normal_scale(&self) -> f64 {
+        DepthNet::normal_scale(self)
     }
 }
 
@@ -420,6 +428,87 @@ fn frame(pts: &[[f64; 3]], g: &Grid, i: usize, j: usize) -> Frame {
     (a, b, (jl, jh), (il, ih))
 }
 
+/// Half-widths (kx, ky) in nodes of the slope-averaging window of scale `sigma` (mm): the square
+/// box whose standard deviation is sigma, k = round(sqrt(3) sigma / spacing); (0, 0) = node scale.
+pub fn smoothing_halfwidths(sigma: f64, g: &Grid) -> (usize, usize) {
+    if !(sigma > 0.0) {
+        return (0, 0);
+    }
+    let k = |h: f64| ((3.0f64.sqrt() * sigma / h).round().min(1e6)) as usize;
+    (k(g.dx), k(g.dy))
+}
+
+/// The per-node-spacing surface tangents (a, b) at node (i, j): the central (one-sided at an
+/// edge) differences of [`frame`] divided by the number of spacings they span.
+#[inline]
+fn unit_frame(pts: &[[f64; 3]], g: &Grid, i: usize, j: usize) -> ([f64; 3], [f64; 3]) {
+    let (a, b, (jl, jh), (il, ih)) = frame(pts, g, i, j);
+    let sa = if jh > jl { 1.0 / (jh - jl) as f64 } else { 1.0 };
+    let sb = if ih > il { 1.0 / (ih - il) as f64 } else { 1.0 };
+    (
+        [a[0] * sa, a[1] * sa, a[2] * sa],
+        [b[0] * sb, b[1] * sb, b[2] * sb],
+    )
+}
+
+/// Summed-area table over an index box of two per-node 3-vectors and a count, for window means.
+struct BoxSums {
+    b: IBox,
+    s: Vec<[f64; 7]>,
+}
+
+impl BoxSums {
+    /// `f(i, j)`: the two vectors of node (i, j), None where it does not count.
+    fn build(b: IBox, f: impl Fn(usize, usize) -> Option<([f64; 3], [f64; 3])>) -> Self {
+        let (h, w) = (b.i1 - b.i0, b.j1 - b.j0);
+        let mut s = vec![[0.0; 7]; (h + 1) * (w + 1)];
+        for ii in 0..h {
+            let mut row = [0.0; 7];
+            for jj in 0..w {
+                if let Some((a, c)) = f(b.i0 + ii, b.j0 + jj) {
+                    for q in 0..3 {
+                        row[q] += a[q];
+                        row[3 + q] += c[q];
+                    }
+                    row[6] += 1.0;
+                }
+                let up = s[ii * (w + 1) + jj + 1];
+                let cell = &mut s[(ii + 1) * (w + 1) + jj + 1];
+                for q in 0..7 {
+                    cell[q] = up[q] + row[q];
+                }
+            }
+        }
+        BoxSums { b, s }
+    }
+    /// Means of the two vectors over the window |i' - i| <= ky, |j' - j| <= kx within the box
+    /// (None when no node in it counts).
+    fn mean(&self, i: usize, j: usize, kx: usize, ky: usize) -> Option<([f64; 3], [f64; 3])> {
+        let w = self.b.j1 - self.b.j0;
+        let i0 = i.saturating_sub(ky).max(self.b.i0) - self.b.i0;
+        let i1 = (i + ky + 1).min(self.b.i1) - self.b.i0;
+        let j0 = j.saturating_sub(kx).max(self.b.j0) - self.b.j0;
+        let j1 = (j + kx + 1).min(self.b.j1) - self.b.j0;
+        if i1 <= i0 || j1 <= j0 {
+            return None;
+        }
+        let at = |ii: usize, jj: usize| self.s[ii * (w + 1) + jj];
+        let (p, q, r, t) = (at(i1, j1), at(i0, j1), at(i1, j0), at(i0, j0));
+        let mut m = [0.0; 7];
+        for k in 0..7 {
+            m[k] = p[k] - q[k] - r[k] + t[k];
+        }
+        if m[6] <= 0.0 {
+            return None;
+        }
+        let n = m[6];
+        Some((
+            [m[0] / n, m[1] / n, m[2] / n],
+            [m[3] / n, m[4] / n, m[5] / n],
+        ))
+    }
+}
+
 /// Index box of the nodes a shot can reach: the beam axis over the surface's z range, widened
 /// by R / |v_z| and by the largest sideways displacement so far.
 fn reach_box(g: &Grid, shot: &Shot, r: f64, zr: (f64, f64), side: f64) -> IBox {
@@ -523,6 +612,8 @@ pub fn compose<M: SurfaceDepth>(
     let mut hit_list = Vec::new();
     // Scratch per shot.
     let mut dep: Vec<(usize, f64, f64, f64, [f64; 3], f64)> = Vec::new();
+    // Window-mean tangents (a, b) of each entry of `dep` when the slope is averaged.
+    let mut frames: Vec<([f64; 3], [f64; 3])> = Vec::new();
     for (k, shot) in shots.iter().enumerate() {
         let net = nets[shot.model];
         let r = reach[shot.model];
@@ -545,7 +636,33 @@ pub fn compose<M: SurfaceDepth>(
         let slope = net.has_slope();
         let r2 = r * r * (1.0 + 1e-12);
         dep.clear();
+        frames.clear();
         let mut any_slope = false;
+        // Slope averaged over the model's lateral scale: window means of the per-spacing
+        // tangents over the reach box widened by the window (summed-area tables).
+        let (kx, ky) = if slope {
+            smoothing_halfwidths(net.normal_scale(), grid)
+        } else {
+            (0, 0)
+        };
+        let smooth = (kx > 0 || ky > 0) && !bx.is_empty();
+        let eb = IBox {
+            i0: bx.i0.saturating_sub(ky),
+            i1: (bx.i1 + ky).min(ny),
+            j0: bx.j0.saturating_sub(kx),
+            j1: (bx.j1 + kx).min(nx),
+        };
+        let sums = if smooth {
+            Some(BoxSums::build(eb, |i, j| {
+                if pts[i * nx + j][2].is_finite() {
+                    Some(unit_frame(&pts, grid, i, j))
+                } else {
+                    None
+                }
+            }))
+        } else {
+            None
+        };
         for i in bx.i0..bx.i1 {
             for j in bx.j0..bx.j1 {
                 let p = pts[i * nx + j];
@@ -563,7 +680,14 @@ pub fn compose<M: SurfaceDepth>(
                 if s >= r {
                     continue;
                 }
-                let cos = if slope {
+                let cos = if let Some(bs) = &sums {
+                    let (a, b) = bs
+                        .mean(i, j, kx, ky)
+                        .unwrap_or_else(|| unit_frame(&pts, grid, i, j));
+                    frames.push((a, b));
+                    let m = cross(&a, &b);
+                    -dot(&v, &m) / dot(&m, &m).sqrt()
+                } else if slope {
                     let (a, b, _, _) = frame(&pts, grid, i, j);
                     let m = cross(&a, &b);
                     -dot(&v, &m) / dot(&m, &m).sqrt()
@@ -595,17 +719,45 @@ pub fn compose<M: SurfaceDepth>(
                     continue;
                 }
                 if any_slope {
-                    // The normal spreads a tangent by one node.
-                    let grown = patch.b.dilate(1, grid).intersect(&bx);
+                    // The normal spreads a tangent by one node (plus the averaging window).
+                    let grown = patch.b.dilate(1 + kx.max(ky), grid).intersect(&bx);
                     patch.grow(grown);
                 }
+                // Window means of the tangent's per-spacing differences (same nodes, same
+                // counts as the values: the mean of the derivative is the derivative of the mean).
+                let dsums = if smooth && any_slope {
+                    let pr = &*patch;
+                    Some(BoxSums::build(eb, |i, j| {
+                        if !pts[i * nx + j][2].is_finite() {
+                            return None;
+                        }
+                        let (_, _, (jl, jh), (il, ih)) = frame(&pts, grid, i, j);
+                        let da = if jh > jl {
+                            let t = sub(&pr.get(i, jh), &pr.get(i, jl));
+                            let f = 1.0 / (jh - jl) as f64;
+                            [t[0] * f, t[1] * f, t[2] * f]
+                        } else {
+                            [0.0; 3]
+                        };
+                        let db = if ih > il {
+                            let t = sub(&pr.get(ih, j), &pr.get(il, j));
+                            let f = 1.0 / (ih - il) as f64;
+                            [t[0] * f, t[1] * f, t[2] * f]
+                        } else {
+                            [0.0; 3]
+                        };
+                        Some((da, db))
+                    }))
+                } else {
+                    None
+                };
                 let (dcp, dvp) = if own {
                     pd[t % per]
                 } else {
                     ([0.0; 3], [0.0; 3])
                 };
                 let mut upd: Vec<(usize, [f64; 3])> = Vec::with_capacity(dep.len());
-                for &(idx, d, gs, gc, u, s) in dep.iter() {
+                for (e_k, &(idx, d, gs, gc, u, s)) in dep.iter().enumerate() {
                     let (i, j) = (idx / nx, idx % nx);
                     let tp = patch.get(i, j);
                     let p = pts[idx];
@@ -618,16 +770,24 @@ pub fn compose<M: SurfaceDepth>(
                     }
                     let mut dcos = 0.0;
                     if gc != 0.0 {
-                        let (a, b, (jl, jh), (il, ih)) = frame(&pts, grid, i, j);
-                        let da = if jl == jh {
-                            [0.0; 3]
+                        let (a, b, da, db) = if let (Some(ds), Some(&(a, b))) =
+                            (&dsums, frames.get(e_k))
+                        {
+                            let (da, db) = ds.mean(i, j, kx, ky).unwrap_or(([0.0; 3], [0.0; 3]));
+                            (a, b, da, db)
                         } else {
-                            sub(&patch.get(i, jh), &patch.get(i, jl))
-                        };
-                        let db = if il == ih {
-                            [0.0; 3]
-                        } else {
-                            sub(&patch.get(ih, j), &patch.get(il, j))
+                            let (a, b, (jl, jh), (il, ih)) = frame(&pts, grid, i, j);
+                            let da = if jl == jh {
+                                [0.0; 3]
+                            } else {
+                                sub(&patch.get(i, jh), &patch.get(i, jl))
+                            };
+                            let db = if il == ih {
+                                [0.0; 3]
+                            } else {
+                                sub(&patch.get(ih, j), &patch.get(il, j))
+                            };
+                            (a, b, da, db)
                         };
                         let m = cross(&a, &b);
                         let mn = dot(&m, &m).sqrt();

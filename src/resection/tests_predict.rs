@@ -28,6 +28,24 @@ impl SurfaceDepth for Bump {
     }
 }
 
+/// A model with a slope-averaging scale (mm) around another.
+pub struct Smoothed<'a, M: SurfaceDepth> {
+    pub inner: &'a M,
+    pub sigma: f64,
+}
+
+impl<M: SurfaceDepth> SurfaceDepth for Smoothed<'_, M> {
+    fn depth_on_surface(&self, s: f64, c: f64) -> (f64, f64, f64) {
+        self.inner.depth_on_surface(s, c)
+    }
+    fn reach(&self) -> f64 {
+        self.inner.reach()
+    }
+    fn normal_scale(&self) -> f64 {
+        self.sigma
+    }
+}
+
 pub fn wavy(g: &Grid) -> Vec<f64> {
     let mut z = Vec::with_capacity(g.len());
     for i in 0..g.ny {
@@ -93,6 +111,10 @@ fn perturb(s: &[Shot], k: usize, p: usize, h: f64) -> Vec<Shot> {
 }
 
 fn check_tangents(n: usize, tilted: bool, apart: bool, kappa: f64) {
+    check_tangents_smoothed(n, tilted, apart, kappa, 0.0)
+}
+
+fn check_tangents_smoothed(n: usize, tilted: bool, apart: bool, kappa: f64, sigma: f64) {
     let g = grid();
     let z = wavy(&g);
     let m0 = Bump {
@@ -105,7 +127,11 @@ fn check_tangents(n: usize, tilted: bool, apart: bool, kappa: f64) {
         radius: 0.3,
         kappa,
     };
-    let nets = [&m0, &m1];
+    let (s0, s1) = (
+        Smoothed { inner: &m0, sigma },
+        Smoothed { inner: &m1, sigma },
+    );
+    let nets = [&s0, &s1];
     let reach = [m0.reach(), m1.reach()];
     let sh = shots(n, tilted, apart);
     let params = if tilted {
@@ -161,7 +187,7 @@ fn check_tangents(n: usize, tilted: bool, apart: bool, kappa: f64) {
     );
     assert!(
         worst <= 1e-6 * (1.0 + scale),
-        "n={n} tilted={tilted} apart={apart} kappa={kappa}: worst |fd - an| = {worst:e} (scale {scale:e})"
+        "n={n} tilted={tilted} apart={apart} kappa={kappa} sigma={sigma}: worst |fd - an| = {worst:e} (scale {scale:e})"
     );
 }
 
@@ -179,6 +205,85 @@ fn tangents_match_central_differences_tilted() {
         check_tangents(n, true, apart, 0.0);
         check_tangents(n, true, apart, 0.8);
     }
+}
+
+#[test]
+fn tangents_match_central_differences_with_slope_averaging() {
+    // sigma 0.06 / 0.1 mm on the 0.05 mm grid: windows of half-width 2 and 3 nodes.
+    for &sigma in &[0.06, 0.1] {
+        for &(n, apart) in &[(2, false), (6, false), (2, true)] {
+            check_tangents_smoothed(n, false, apart, 0.8, sigma);
+            check_tangents_smoothed(n, true, apart, 0.8, sigma);
+        }
+    }
+}
+
+#[test]
+fn slope_averaging_window_is_the_box_of_that_standard_deviation() {
+    let g = grid();
+    assert_eq!(smoothing_halfwidths(0.0, &g), (0, 0));
+    assert_eq!(smoothing_halfwidths(0.01, &g), (0, 0));
+    assert_eq!(smoothing_halfwidths(0.1, &g), (3, 3));
+    // A box of half-width k nodes has standard deviation sqrt(k (k + 1) / 3) spacings.
+    let k = smoothing_halfwidths(0.2, &g).0 as f64;
+    let sd = (k * (k + 1.0) / 3.0).sqrt() * g.dx;
+    assert!((sd - 0.2).abs() < 0.5 * g.dx, "sd {sd}");
+}
+
+#[test]
+fn slope_averaging_keeps_a_plane_and_flattens_a_pit() {
+    // On a tilted plane the averaged slope is the plane's: the same cut with and without it.
+    let g = grid();
+    let a = 0.4;
+    let z: Vec<f64> = (0..g.len()).map(|k| a * g.x(k % g.nx)).collect();
+    let m = Bump {
+        depth: 0.3,
+        radius: 0.45,
+        kappa: 0.8,
+    };
+    let sm = Smoothed {
+        inner: &m,
+        sigma: 0.1,
+    };
+    let shot = [Shot {
+        axis_point: [0.0, 0.0, 0.5],
+        direction: [0.0, 0.0, -1.0],
+        model: 0,
+    }];
+    let plain = compose(&g, &z, &shot, &[&m], &[m.reach()], Params::None, false).unwrap();
+    let avg = compose(&g, &z, &shot, &[&sm], &[m.reach()], Params::None, false).unwrap();
+    for (p, q) in plain.points.iter().zip(avg.points.iter()) {
+        assert!((p[2] - q[2]).abs() < 1e-12, "{} vs {}", p[2], q[2]);
+    }
+    // A narrow pit (one node wide, steep walls): node-scale normals see its walls steep and cut
+    // them less; averaged over 3 nodes each side the walls are gentler and cut deeper.
+    // (Physical sign: a steeper surface is cut less, kappa < 0.)
+    let m = Bump {
+        depth: 0.3,
+        radius: 0.45,
+        kappa: -0.8,
+    };
+    let sm = Smoothed {
+        inner: &m,
+        sigma: 0.1,
+    };
+    let mut z = vec![0.0; g.len()];
+    let (ic, jc) = (g.ny / 2, g.nx / 2);
+    z[ic * g.nx + jc + 1] = -0.1;
+    let at = [Shot {
+        axis_point: [g.x(jc), g.y(ic), 0.5],
+        direction: [0.0, 0.0, -1.0],
+        model: 0,
+    }];
+    let plain = compose(&g, &z, &at, &[&m], &[m.reach()], Params::None, false).unwrap();
+    let avg = compose(&g, &z, &at, &[&sm], &[m.reach()], Params::None, false).unwrap();
+    let wall = ic * g.nx + jc + 2;
+    assert!(
+        avg.points[wall][2] < plain.points[wall][2] - 1e-3,
+        "wall of the pit: averaged {} vs node-scale {}",
+        avg.points[wall][2],
+        plain.points[wall][2]
+    );
 }
 
 #[test]
