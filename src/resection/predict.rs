@@ -431,7 +431,7 @@ fn frame(pts: &[[f64; 3]], g: &Grid, i: usize, j: usize) -> Frame {
 /// Half-widths (kx, ky) in nodes of the slope-averaging window of scale `sigma` (mm): the square
 /// box whose standard deviation is sigma, k = round(sqrt(3) sigma / spacing); (0, 0) = node scale.
 pub fn smoothing_halfwidths(sigma: f64, g: &Grid) -> (usize, usize) {
-    if !(sigma > 0.0) {
+    if sigma.is_nan() || sigma <= 0.0 {
         return (0, 0);
     }
     let k = |h: f64| ((3.0f64.sqrt() * sigma / h).round().min(1e6)) as usize;
