@@ -1,5 +1,14 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
+
+from cavityplan.experiments.oct_real import find_real_oct
+
+#: ``shared/data/real-oct`` beside the repository, or None (then the tests that need it skip).
+REAL_OCT = find_real_oct(Path(__file__).resolve().parent)
+#: Marks a test that needs the real OCT B-scans.
+needs_real = pytest.mark.skipif(REAL_OCT is None, reason="real OCT data not found at <repo>/../shared/data/real-oct")
 
 
 @pytest.fixture

@@ -5,13 +5,12 @@ detector"): with ``gamma="auto"`` gamma 0.5 / gamma 2 / fall-off 15 dB measured 
 1.63 px pooled MAE (default gamma 1: 6.99 / 10.92 / 3.95), unperturbed 1.08 px.
 """
 
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from conftest import REAL_OCT, needs_real
 
-from cavityplan.experiments.oct_real import find_real_oct
 from cavityplan.experiments.oct_robustness import case_seed, load_real, perturb, score_case
 from cavityplan.oct.surface import (
     GAMMA_RANGE,
@@ -20,9 +19,6 @@ from cavityplan.oct.surface import (
     _otsu,
     display_gamma,
 )
-
-ROOT = find_real_oct(Path(__file__).resolve().parent)
-needs_real = pytest.mark.skipif(ROOT is None, reason="real OCT data not found at <repo>/../shared/data/real-oct")
 
 
 def _log_speckle(rng, looks, rows=300, cols=400):
@@ -79,7 +75,7 @@ def test_gamma_option_is_validated():
 
 @pytest.fixture(scope="module")
 def real():
-    return load_real(ROOT)
+    return load_real(REAL_OCT)
 
 
 @needs_real

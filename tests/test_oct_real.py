@@ -6,14 +6,13 @@ checked to reproduce the data README's baseline (50.8 px: it finds the RPE, not 
 Figures: ``python -m cavityplan.experiments.oct_real real``.
 """
 
-from pathlib import Path
 
 import pytest
+from conftest import REAL_OCT, needs_real
 
-from cavityplan.experiments.oct_real import find_real_oct, score_real
+from cavityplan.experiments.oct_real import score_real
 
-ROOT = find_real_oct(Path(__file__).resolve().parent)
-pytestmark = pytest.mark.skipif(ROOT is None, reason="real OCT data not found at <repo>/../shared/data/real-oct")
+pytestmark = needs_real
 
 # Achieved when this test was written (docs/studies/oct.md): robust 1.088 px pooled (rows + 0.8 px
 # delineation convention), 86.8 % of columns within 2 px; argmax 50.78 px.
@@ -23,7 +22,7 @@ MARGIN_PX = 0.15
 
 @pytest.fixture(scope="module")
 def scores():
-    return score_real(ROOT)
+    return score_real(REAL_OCT)
 
 
 def test_robust_within_margin_of_achieved_mae(scores):

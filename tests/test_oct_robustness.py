@@ -10,12 +10,12 @@ with a little room: MAE <= 1.5 px and gross <= 6 % (twice the unperturbed share)
 must mostly stay empty (false rows <= 5 %).
 """
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REAL_OCT, needs_real
 
-from cavityplan.experiments.oct_real import find_real_oct, score_real
+from cavityplan.experiments.oct_real import score_real
 from cavityplan.experiments.oct_robustness import (
     PERTURBATIONS,
     SYNTHETIC,
@@ -25,9 +25,6 @@ from cavityplan.experiments.oct_robustness import (
     score_case,
     synthetic_case,
 )
-
-ROOT = find_real_oct(Path(__file__).resolve().parent)
-needs_real = pytest.mark.skipif(ROOT is None, reason="real OCT data not found at <repo>/../shared/data/real-oct")
 
 MAE_TOL_PX = 1.5
 GROSS_TOL = 0.06
@@ -44,7 +41,7 @@ KNOWN_FAILURES = {
 
 @pytest.fixture(scope="module")
 def real():
-    return load_real(ROOT)
+    return load_real(REAL_OCT)
 
 
 def _param(name):
@@ -74,7 +71,7 @@ def test_robust_detector_on_synthetic_non_retina(kind):
 def test_unperturbed_case_equals_the_real_data_score(real):
     """The study's scoring of "none" is evaluate.score_real's (same images, same convention)."""
     cases = [perturb("none", img, b, 0, dz) for _, img, b, dz in real]
-    want = score_real(ROOT, methods=("robust",))["robust"]
+    want = score_real(REAL_OCT, methods=("robust",))["robust"]
     got = score_case(cases, "robust")
     assert got["columns"] == want["columns"] == 11322
     assert got["mae"] == pytest.approx(want["pooled_mae"], abs=1e-9)

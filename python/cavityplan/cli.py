@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sm.add_argument("out", help="output folder (new or empty; see --overwrite)")
     sm.add_argument("--seed", type=SEED, default=0, help="random seed (default 0); same seed, same files")
-    sm.add_argument("--models", nargs="+", metavar="MODEL", help="model names, e.g. agar-0.5-low agar-2.5-high (default: all 9)")
+    sm.add_argument("--settings", "--models", dest="models", nargs="+", metavar="SETTING", help="laser settings (tissue + energy), e.g. agar-0.5-low agar-2.5-high (default: all 9); --models is the older name")
     sm.add_argument("--quick", action="store_true", help="small set for tests: 2 models, small volumes")
     sm.add_argument("--surface", choices=["plane", "curved"], default="plane", help="pre-ablation surface (default plane)")
     sm.add_argument("--family", default="default", help="ablation/phantom physics: default, tophat, steady, berm, elliptic, tilted, curved, shallow, deep, tissue, calibration (phantoms tilted 30-60 deg for the depth model's slope term), or a combination such as berm+curved (cavityplan.simulate.families)")

@@ -566,8 +566,18 @@ class CavityDataset:
         }
 
     @property
+    def setting(self) -> np.ndarray:
+        """The laser setting of each tuple: the ``model`` column (the CSV's spec'd name)."""
+        return self.model
+
+    @property
+    def settings(self) -> list[str]:
+        """Laser settings in order of first appearance (the same as :attr:`models`)."""
+        return self.models
+
+    @property
     def models(self) -> list[str]:
-        """Model names in order of first appearance."""
+        """Setting names (the ``model`` column) in order of first appearance."""
         _, first = np.unique(self.model, return_index=True)
         return [str(self.model[i]) for i in sorted(first)]
 

@@ -8,9 +8,12 @@ scan format of ``shared/spec/oct-scan-format.md`` with its answer key (``truth.j
 """
 
 from .dataset import (
+    LASER_SETTINGS,
     MODELS,
+    QUICK_LASER_SETTINGS,
     QUICK_MODELS,
     QUICK_SETTINGS,
+    LaserSetting,
     Model,
     ScanSettings,
     SimulatedCavity,
@@ -32,7 +35,9 @@ __all__ = [
     "BEAM",
     "FAMILIES",
     "LASER",
+    "LASER_SETTINGS",
     "MODELS",
+    "QUICK_LASER_SETTINGS",
     "QUICK_MODELS",
     "QUICK_SETTINGS",
     "TISSUES",
@@ -40,6 +45,7 @@ __all__ = [
     "FireResult",
     "HeightMapScanSettings",
     "HeightMapSurface",
+    "LaserSetting",
     "Model",
     "OctSettings",
     "Phantom",

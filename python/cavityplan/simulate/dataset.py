@@ -42,7 +42,10 @@ __all__ = [
     "MODELS",
     "QUICK_MODELS",
     "QUICK_SETTINGS",
+    "LASER_SETTINGS",
+    "LaserSetting",
     "Model",
+    "QUICK_LASER_SETTINGS",
     "ScanSettings",
     "SimulatedCavity",
     "incident_vector_for",
@@ -63,8 +66,12 @@ CAVITIES_PER_MODEL = 6
 
 
 @dataclass(frozen=True)
-class Model:
-    """One phantom-energy model: a tissue and a shot energy."""
+class LaserSetting:
+    """One laser setting: a tissue (phantom) and a shot energy (``Model`` is its older name).
+
+    In the package's vocabulary "model" means the fitted depth network; the simulator's
+    phantom-energy groups are laser *settings* (``dataset.json`` keeps its spec'd key ``model``).
+    """
 
     name: str
     tissue: Tissue
@@ -81,8 +88,12 @@ def _models() -> dict:
     for pct in ("0.5", "1.5", "2.5"):
         for level, e in ENERGIES_J.items():
             name = f"agar-{pct}-{level}"
-            out[name] = Model(name, TISSUES[f"agar-{pct}%"], e, level)
+            out[name] = LaserSetting(name, TISSUES[f"agar-{pct}%"], e, level)
     return out
+
+
+#: The class's older name.
+Model = LaserSetting
 
 
 #: The nine models, in the paper's order; iterating gives the names.
@@ -90,6 +101,9 @@ MODELS = MappingProxyType(_models())
 _MODEL_INDEX = {name: i for i, name in enumerate(MODELS)}
 #: Models of the quick set: the shallowest-softest and the deepest-stiffest extremes.
 QUICK_MODELS = ("agar-0.5-high", "agar-2.5-low")
+#: The same registry and quick set under the package's vocabulary (laser settings, not models).
+LASER_SETTINGS = MODELS
+QUICK_LASER_SETTINGS = QUICK_MODELS
 
 
 @dataclass(frozen=True)
