@@ -28,6 +28,7 @@ from dataclasses import dataclass, fields, replace
 import cv2
 import numpy as np
 
+from .. import _core
 from .denoise import (
     PAPER_DIAMETER,
     PAPER_SIGMA_COLOR,
@@ -531,8 +532,6 @@ def _smooth(stack: np.ndarray, opt: RobustOptions, denoised: bool):
 
 
 def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared:
-    from .. import _core
-
     sm, fine, pad = _smooth(stack, opt, denoised)
     # (at least one noise unit: min_snr = 0 must not make the normalisers' floor 0)
     floor = (3.0 * max(opt.min_snr, 1.0 / 3.0) * _mad_noise(sm)).astype(np.float32)
@@ -580,8 +579,6 @@ def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: floa
 
 
 def _paths(base: np.ndarray, opt: RobustOptions, prior: np.ndarray | None = None) -> np.ndarray:
-    from .. import _core
-
     table = _jump_table(opt.jump_costs)
     base = np.ascontiguousarray(base, dtype=np.float32)  # the core reads C order
     if prior is None:
