@@ -118,6 +118,10 @@ def test_plan_recovers_a_target_made_by_the_model_and_metrics_match():
     assert np.max(np.abs(again.z - p.predicted.z)) < 1e-12
     assert p.metrics.to_dict() == resection_metrics(s0, again, target).to_dict()
     assert p.to_dict()["predicted"] == p.metrics.to_dict()
+    # The core reports where its time went; the phases are disjoint parts of the run.
+    assert set(p.phase_s) == {"insertion", "compose", "evaluate", "normal_equations", "qp"}
+    assert all(v >= 0 for v in p.phase_s.values()) and sum(p.phase_s.values()) <= p.time_s
+    assert p.to_dict()["planner"]["phase_s"] == p.phase_s
 
 
 def test_floor_is_never_crossed_and_what_lies_below_it_is_reported(tmp_path):

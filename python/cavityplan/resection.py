@@ -209,6 +209,10 @@ class ResectionPlan:
         Target volume below the floor plus margin, left uncut.
     nit, nfev, insertions, removals, reseats, qp_solves, cost, cost_empty, time_s
         Counts, the surrogate cost (mm^3) at the plan and for the empty plan, wall time (s).
+    phase_s : dict
+        Seconds of the core's phases: ``insertion`` (scoring candidates), ``compose``
+        (composed predictions), ``evaluate`` (cost and constraints), ``normal_equations``,
+        ``qp`` (the step problems).
     """
 
     def __init__(self, **kw):
@@ -239,6 +243,7 @@ class ResectionPlan:
                 "cost_mm3": self.cost,
                 "cost_empty_mm3": self.cost_empty,
                 "time_s": self.time_s,
+                "phase_s": self.phase_s,
             },
         }
 
@@ -388,6 +393,7 @@ def plan_resection(
         cost=r["cost"],
         cost_empty=r["cost_empty"],
         time_s=r["time_s"],
+        phase_s={k: float(v) for k, v in r["phase_s"].items()},
     )
 
 

@@ -223,6 +223,13 @@ fn plan_resection<'py>(
     d.set_item("unreachable_mm3", r.unreachable_mm3)?;
     d.set_item("min_gain", r.min_gain)?;
     d.set_item("time_s", r.time_s)?;
+    let ph = PyDict::new(py);
+    ph.set_item("insertion", r.phase_s.insertion)?;
+    ph.set_item("compose", r.phase_s.compose)?;
+    ph.set_item("evaluate", r.phase_s.evaluate)?;
+    ph.set_item("normal_equations", r.phase_s.normal_equations)?;
+    ph.set_item("qp", r.phase_s.qp)?;
+    d.set_item("phase_s", ph)?;
     Ok(d)
 }
 

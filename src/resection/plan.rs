@@ -50,6 +50,14 @@ use std::time::Instant;
 /// Stride of the insertion candidates, in units of the model's reach.
 const INSERT_STRIDE: f64 = 0.25;
 
+/// Insertion candidates are ranked on their depth profile subsampled to about R / INSERT_COARSE
+/// node steps; the INSERT_EXACT best per model are scored on the full profile.
+const INSERT_COARSE: f64 = 8.0;
+const INSERT_EXACT: usize = 8;
+
+/// Floor-row corrections of one Gauss-Newton iteration before its trust region shrinks.
+const FLOOR_CORRECTIONS: usize = 3;
+
 /// Insertions between two removal passes.
 const PRUNE_EVERY: usize = 5;
 
@@ -204,6 +212,8 @@ pub struct PlanOutcome {
     pub unreachable_mm3: f64,
     pub min_gain: f64,
     pub time_s: f64,
+    /// Where the time went.
+    pub phase_s: PhaseTimes,
 }
 
 /// A planning problem on one grid. `target` and `floor` are on the surface grid (NaN: absent).
@@ -235,6 +245,23 @@ struct Ctx<'a, M: SurfaceDepth> {
     nfev: usize,
     nit: usize,
     qp: usize,
+    /// Seconds spent per phase (see [`PlanOutcome::phase_s`]).
+    times: PhaseTimes,
+}
+
+/// Wall time of the planner's phases (s): where a run's time goes.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PhaseTimes {
+    /// Scoring the insertion candidates.
+    pub insertion: f64,
+    /// Composed predictions (with and without tangents).
+    pub compose: f64,
+    /// Cost and constraint evaluation of compositions.
+    pub evaluate: f64,
+    /// Gauss-Newton normal equations (residuals, weights, J^T W J).
+    pub normal_equations: f64,
+    /// Step QPs (Cholesky and Clarabel).
+    pub qp: f64,
 }
 
 /// Cost terms of a composition.
@@ -282,7 +309,14 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         (t, tx, ty, l, lx, ly)
     }
 
-    fn evaluate(&self, c: &Composition) -> Eval {
+    fn evaluate(&mut self, c: &Composition) -> Eval {
+        let t0 = Instant::now();
+        let ev = self.evaluate_inner(c);
+        self.times.evaluate += t0.elapsed().as_secs_f64();
+        ev
+    }
+
+    fn evaluate_inner(&self, c: &Composition) -> Eval {
         let a = self.g.dx * self.g.dy;
         let moved = c.moved_sideways;
         let lowf = if moved && self.has_floor {
@@ -333,7 +367,8 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
 
     fn compose(&mut self, shots: &[Shot], params: Params, hits: bool) -> Result<Composition> {
         self.nfev += 1;
-        compose(
+        let t0 = Instant::now();
+        let c = compose(
             &self.g,
             self.z,
             shots,
@@ -341,15 +376,38 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             &self.reach,
             params,
             hits,
-        )
+        );
+        self.times.compose += t0.elapsed().as_secs_f64();
+        c
     }
 
     /// Best vertical shot to append: (gain, shot) or None.
-    fn best_insertion(&self, cur: &[f64]) -> Option<(f64, Shot)> {
+    fn best_insertion(&mut self, cur: &[f64]) -> Option<(f64, Shot)> {
+        let t0 = Instant::now();
+        let best = self.best_insertion_inner(cur);
+        self.times.insertion += t0.elapsed().as_secs_f64();
+        best
+    }
+
+    fn best_insertion_inner(&self, cur: &[f64]) -> Option<(f64, Shot)> {
         let g = &self.g;
         let a = g.dx * g.dy;
         let d = self.s.delta;
         let mut best: Option<(f64, Shot)> = None;
+        // Residual and cost term of every node on the current surface (NaN: not counted),
+        // computed once for all candidates.
+        let base: Vec<(f64, f64)> = cur
+            .iter()
+            .zip(&self.t)
+            .map(|(&zc, &t)| {
+                if zc.is_finite() && t.is_finite() {
+                    let e0 = zc - t;
+                    (e0, self.weight(e0) * rho(e0, d))
+                } else {
+                    (f64::NAN, 0.0)
+                }
+            })
+            .collect();
         for (m, model) in self.models.iter().enumerate() {
             let r = self.reach[m];
             if r <= 0.0 {
@@ -384,31 +442,62 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     }
                 }
             }
-            let scored: Vec<(f64, usize, usize)> = cands
-                .par_iter()
-                .filter_map(|&(i, j)| {
-                    let mut gain = 0.0;
-                    for &(di, dj, dd) in &prof {
-                        let (ii, jj) = (i as isize + di, j as isize + dj);
-                        if ii < 0 || jj < 0 || ii >= g.ny as isize || jj >= g.nx as isize {
-                            continue;
-                        }
-                        let idx = ii as usize * g.nx + jj as usize;
-                        let zc = cur[idx];
-                        if !zc.is_finite() || !self.t[idx].is_finite() {
-                            continue;
-                        }
-                        let zn = zc - dd;
-                        if zn < self.low[idx] - 1e-12 && dd > 0.0 {
-                            return None;
-                        }
-                        let (e0, e1) = (zc - self.t[idx], zn - self.t[idx]);
-                        gain += self.weight(e0) * rho(e0, d) - self.weight(e1) * rho(e1, d);
+            // Gain of the shot at node (i, j) over the profile `pr` (each node standing for
+            // `wt` nodes); None when it would take a node below L.
+            let score = |i: usize, j: usize, pr: &[(isize, isize, f64)], wt: f64| -> Option<f64> {
+                let mut gain = 0.0;
+                for &(di, dj, dd) in pr {
+                    let (ii, jj) = (i as isize + di, j as isize + dj);
+                    if ii < 0 || jj < 0 || ii >= g.ny as isize || jj >= g.nx as isize {
+                        continue;
                     }
-                    Some((gain * a, i, j))
-                })
+                    let idx = ii as usize * g.nx + jj as usize;
+                    let (e0, r0) = base[idx];
+                    if e0.is_nan() {
+                        continue;
+                    }
+                    if dd > 0.0 && cur[idx] - dd < self.low[idx] - 1e-12 {
+                        return None;
+                    }
+                    let e1 = e0 - dd;
+                    gain += r0 - self.weight(e1) * rho(e1, d);
+                }
+                Some(gain * a * wt)
+            };
+            // Two levels: every candidate is ranked on the profile subsampled every `cs`
+            // nodes (weighted cs^2), the best INSERT_EXACT of them are scored exactly, and the
+            // exact gain decides. A subsampled profile of R / (8 dx) steps keeps about 200
+            // nodes of the reach disc; the exact scores of the few best then cost little.
+            let cs = ((r / (INSERT_COARSE * g.dx.max(g.dy))).floor() as isize).max(1);
+            let coarse: Vec<(isize, isize, f64)> = prof
+                .iter()
+                .copied()
+                .filter(|&(di, dj, _)| di.rem_euclid(cs) == 0 && dj.rem_euclid(cs) == 0)
                 .collect();
-            for (gain, i, j) in scored {
+            let (pr, wt) = if cs > 1 {
+                (&coarse[..], (cs * cs) as f64)
+            } else {
+                (&prof[..], 1.0)
+            };
+            let mut ranked: Vec<(f64, usize)> = cands
+                .par_iter()
+                .enumerate()
+                .filter_map(|(k, &(i, j))| score(i, j, pr, wt).map(|gn| (gn, k)))
+                .collect();
+            if cs > 1 {
+                ranked.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
+                ranked.truncate(INSERT_EXACT);
+                let mut exact: Vec<(f64, usize)> = ranked
+                    .par_iter()
+                    .filter_map(|&(_, k)| {
+                        score(cands[k].0, cands[k].1, &prof, 1.0).map(|gn| (gn, k))
+                    })
+                    .collect();
+                exact.sort_by_key(|x| x.1);
+                ranked = exact;
+            }
+            for (gain, k) in ranked {
+                let (i, j) = cands[k];
                 if best.map(|(bg, _)| gain > bg).unwrap_or(true) {
                     best = Some((
                         gain,
@@ -468,13 +557,19 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         let mut tr = self.s.trust_radius;
         let a = self.g.dx * self.g.dy;
         let mut done = 0;
+        // The accepted trial's composition, tangents included: the next iteration's linearisation.
+        let mut next: Option<Composition> = None;
         while done < iters {
             if self.nit >= self.s.max_iter {
                 return Ok((shots, cost, false));
             }
             self.nit += 1;
             done += 1;
-            let comp = self.compose(&shots, self.params(), false)?;
+            let comp = match next.take() {
+                Some(c) => c,
+                None => self.compose(&shots, self.params(), false)?,
+            };
+            let t_ne = Instant::now();
             let moved = comp.moved_sideways;
             // Per patch: residual and floor Jacobian values on its box.
             let nxg = self.g.nx;
@@ -567,6 +662,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     h[(pb, pa)] = sum;
                 }
             }
+            self.times.normal_equations += t_ne.elapsed().as_secs_f64();
             let tr_scale = (0..n).map(|k| h[(k, k)]).fold(0.0, f64::max).max(1e-300);
             for k in 0..n {
                 h[(k, k)] += 1e-9 * tr_scale;
@@ -594,7 +690,13 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     }
                 }
             }
-            // Accept or shrink the trust region.
+            // Accept or shrink the trust region. A trial that crosses the floor where the
+            // linearised rows said it would not (the cut deepens faster than linearly as a shot
+            // moves closer) tightens those nodes' rows by the gap it showed and is re-solved in
+            // the same region (a second-order correction), up to FLOOR_CORRECTIONS times before
+            // the region shrinks.
+            let mut tight: Vec<f64> = Vec::new();
+            let mut corrections = 0;
             let mut accepted = false;
             let mut inner = 0;
             while !accepted {
@@ -602,18 +704,30 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 if tr < self.s.xtol || inner > 30 {
                     return Ok((shots, cost, true));
                 }
-                let step = self.step_qp(&h, &gv, &th, tr, &comp, &jg, &floor_nodes, &slack)?;
+                let t_qp = Instant::now();
+                let step = self.step_qp(&h, &gv, &th, tr, &comp, &jg, &floor_nodes, &slack, &tight);
+                self.times.qp += t_qp.elapsed().as_secs_f64();
+                let step = step?;
                 let Some(dth) = step else {
                     tr *= 0.25;
                     continue;
                 };
                 let pred = -(gv.dot(&dth) + 0.5 * dth.dot(&(&h * &dth)));
-                if pred.is_nan() || pred <= 0.0 {
+                // Converged when the model itself promises less than a tenth of the ftol test
+                // (the trust region would otherwise shrink step by step to xtol).
+                if pred.is_nan() || pred <= 0.0 || pred < 0.1 * self.s.ftol * cost {
                     return Ok((shots, cost, true));
                 }
                 let thn: Vec<f64> = th.iter().zip(dth.iter()).map(|(a, b)| a + b).collect();
                 let cand = self.shots_at(&shots, &thn);
-                let cc = self.compose(&cand, Params::None, false)?;
+                // Trials carry tangents unless this is the last iteration: an accepted trial is
+                // linearised next without composing it again.
+                let last = done >= iters || self.nit >= self.s.max_iter;
+                let cc = self.compose(
+                    &cand,
+                    if last { Params::None } else { self.params() },
+                    false,
+                )?;
                 let ev = self.evaluate(&cc);
                 let ratio = (cost - ev.cost) / pred;
                 if ev.feasible && ev.cost < cost && ratio > 1e-4 {
@@ -630,12 +744,72 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     if rel < self.s.ftol || stepn < self.s.xtol {
                         return Ok((shots, cost, true));
                     }
+                    if !last {
+                        next = Some(cc);
+                    }
+                } else if !ev.feasible
+                    && !moved
+                    && !cc.moved_sideways
+                    && corrections < FLOOR_CORRECTIONS
+                    && self.floor_gaps(&comp, &jg, &cc, &floor_nodes, &slack, &dth, &mut tight)
+                {
+                    corrections += 1;
                 } else {
                     tr *= 0.25;
                 }
             }
         }
         Ok((shots, cost, false))
+    }
+
+    /// After a trial step `d` that crossed the floor (vertical shots: the points stay on their
+    /// columns): at every floor node the trial took below L, the gap between the linearised
+    /// slack and the composed one is added to `tight` (the node's row then asks for that much
+    /// more slack). False when no node showed a gap, or a crossed node has no row (nothing to
+    /// correct: the caller shrinks the region).
+    #[allow(clippy::too_many_arguments)]
+    fn floor_gaps(
+        &self,
+        comp: &Composition,
+        jg: &[Vec<f64>],
+        trial: &Composition,
+        floor_nodes: &[usize],
+        slack: &[f64],
+        d: &DVector<f64>,
+        tight: &mut Vec<f64>,
+    ) -> bool {
+        let g = self.g;
+        let mut any = false;
+        for &idx in floor_nodes {
+            let actual = trial.points[idx][2] - self.low[idx];
+            if actual.is_nan() || actual >= -1e-12 {
+                continue;
+            }
+            let (i, j) = (idx / g.nx, idx % g.nx);
+            let mut lin = slack[idx];
+            let mut support = false;
+            for (p, t) in comp.tangents.iter().enumerate() {
+                if t.b.contains(i, j) {
+                    let v = jg[p][(i - t.b.i0) * (t.b.j1 - t.b.j0) + (j - t.b.j0)];
+                    support |= v != 0.0;
+                    lin += v * d[p];
+                }
+            }
+            if !support {
+                // A node the linearisation does not see (a shot's reach moved onto it): no row
+                // can hold it; only a smaller region can.
+                return false;
+            }
+            let gap = lin - actual;
+            if gap > 0.0 {
+                if tight.is_empty() {
+                    tight.resize(g.len(), 0.0);
+                }
+                tight[idx] += gap;
+                any = true;
+            }
+        }
+        any
     }
 
     /// The step: min 1/2 d^T H d + g^T d within the trust box, the field, the tilt polygon and
@@ -651,6 +825,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         jg: &[Vec<f64>],
         floor_nodes: &[usize],
         slack: &[f64],
+        tight: &[f64],
     ) -> Result<Option<DVector<f64>>> {
         let n = th.len();
         let per = self.params().per_shot();
@@ -693,13 +868,18 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     }
                 }
             }
-            (r, slack[idx].max(0.0))
+            // A tightened row may ask the linear slack to rise (b < 0): the region then has no
+            // step that the correction trusts, the QP fails and the caller shrinks the region.
+            match tight.get(idx).copied() {
+                Some(t) if t > 0.0 => (r, slack[idx].max(0.0) - t),
+                _ => (r, slack[idx].max(0.0)),
+            }
         };
         let band = 0.02;
         let mut active: Vec<usize> = floor_nodes
             .iter()
             .copied()
-            .filter(|&i| slack[i] < band)
+            .filter(|&i| slack[i] < band || tight.get(i).is_some_and(|t| *t > 0.0))
             .collect();
         let mut in_set = vec![false; g.len()];
         for &i in &active {
@@ -807,6 +987,10 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         let mut t: f64 = 1.0;
         for (r, bb) in rows {
             let lhs: f64 = r.iter().map(|(p, v)| v * d[*p]).sum();
+            if *bb < 0.0 && lhs > *bb + 1e-9 * bb.abs() {
+                // A tightened floor row (b < 0) that scaling cannot restore.
+                return Ok(None);
+            }
             if lhs > *bb && lhs > 0.0 {
                 t = t.min((*bb / lhs).max(0.0));
             }
@@ -1042,6 +1226,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         nfev: 0,
         nit: 0,
         qp: 0,
+        times: PhaseTimes::default(),
     };
     let empty = cx.compose(&[], Params::None, false)?;
     let cost_empty = cx.evaluate(&empty).cost;
@@ -1230,5 +1415,6 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         unreachable_mm3: unreachable,
         min_gain,
         time_s: t0.elapsed().as_secs_f64(),
+        phase_s: cx.times,
     })
 }

@@ -57,6 +57,15 @@ pub trait SurfaceDepth: Sync {
     fn normal_scale(&self) -> f64 {
         0.0
     }
+    /// Flat-surface depth and its s-derivative over a slice (`d`, `fp` as long as `s`): the
+    /// first two parts of `depth_on_surface(s, 1.0)`. Models may evaluate it vectorised.
+    fn flat_batch(&self, s: &[f64], d: &mut [f64], fp: &mut [f64]) {
+        for ((sv, dv), gv) in s.iter().zip(d.iter_mut()).zip(fp.iter_mut()) {
+            let (a, b, _) = self.depth_on_surface(*sv, 1.0);
+            *dv = a;
+            *gv = b;
+        }
+    }
 }
 
 impl SurfaceDepth for DepthNet {
@@ -73,6 +82,10 @@ impl SurfaceDepth for DepthNet {
     }
     fn normal_scale(&self) -> f64 {
         DepthNet::normal_scale(self)
+    }
+    fn flat_batch(&self, s: &[f64], d: &mut [f64], fp: &mut [f64]) {
+        // The block-vectorised f, f' (the same operations as `value_and_derivative`).
+        self.eval_into(s, d, fp);
     }
 }
 
@@ -614,6 +627,11 @@ pub fn compose<M: SurfaceDepth>(
     let mut dep: Vec<(usize, f64, f64, f64, [f64; 3], f64)> = Vec::new();
     // Window-mean tangents (a, b) of each entry of `dep` when the slope is averaged.
     let mut frames: Vec<([f64; 3], [f64; 3])> = Vec::new();
+    // Scratch of the batched evaluation: node, (I - v v^T)(P - c), s, f(s), f'(s).
+    let mut bidx: Vec<usize> = Vec::new();
+    let mut bu: Vec<[f64; 3]> = Vec::new();
+    let (mut bdist, mut bd, mut bg): (Vec<f64>, Vec<f64>, Vec<f64>) =
+        (Vec::new(), Vec::new(), Vec::new());
     for (k, shot) in shots.iter().enumerate() {
         let net = nets[shot.model];
         let r = reach[shot.model];
@@ -663,7 +681,42 @@ pub fn compose<M: SurfaceDepth>(
         } else {
             None
         };
-        for i in bx.i0..bx.i1 {
+        if !slope {
+            // No slope term: d = f(s) wherever the surface faces; gather the reached nodes,
+            // then evaluate the model over them in one vectorised batch.
+            bidx.clear();
+            bu.clear();
+            bdist.clear();
+            for i in bx.i0..bx.i1 {
+                for j in bx.j0..bx.j1 {
+                    let p = pts[i * nx + j];
+                    if !p[2].is_finite() {
+                        continue;
+                    }
+                    let e = sub(&p, &c);
+                    let ve = dot(&v, &e);
+                    let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
+                    let s2 = dot(&u, &u);
+                    if s2 >= r2 {
+                        continue;
+                    }
+                    let s = s2.sqrt();
+                    if s >= r {
+                        continue;
+                    }
+                    bidx.push(i * nx + j);
+                    bu.push(u);
+                    bdist.push(s);
+                }
+            }
+            bd.resize(bdist.len(), 0.0);
+            bg.resize(bdist.len(), 0.0);
+            net.flat_batch(&bdist, &mut bd, &mut bg);
+            for q in 0..bdist.len() {
+                dep.push((bidx[q], bd[q], bg[q], 0.0, bu[q], bdist[q]));
+            }
+        }
+        for i in (if slope { bx.i0 } else { bx.i1 })..bx.i1 {
             for j in bx.j0..bx.j1 {
                 let p = pts[i * nx + j];
                 if !p[2].is_finite() {

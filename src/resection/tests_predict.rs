@@ -419,3 +419,34 @@ fn a_slope_term_cuts_by_the_incidence_on_a_tilted_plane() {
     }
     assert!(differs > 100);
 }
+
+#[test]
+fn flat_batch_matches_depth_on_surface() {
+    // The vectorised flat-surface evaluation the composition uses without a slope term gives
+    // the per-point depth_on_surface(s, 1) (over more than one block, beyond the reach too).
+    let net = DepthNet::new(
+        vec![6.0, -2.0],
+        vec![2.0, 0.5],
+        vec![-1.3, 0.4],
+        0.2,
+        [0.0, 0.9],
+        [0.0, 0.3],
+    )
+    .unwrap();
+    let s: Vec<f64> = (0..300).map(|k| k as f64 * 0.004).collect();
+    let (mut d, mut fp) = (vec![0.0; s.len()], vec![0.0; s.len()]);
+    net.flat_batch(&s, &mut d, &mut fp);
+    for (k, &sv) in s.iter().enumerate() {
+        let (d0, g0, _) = SurfaceDepth::depth_on_surface(&net, sv, 1.0);
+        assert!(
+            (d[k] - d0).abs() <= 1e-14 * (1.0 + d0.abs()),
+            "s {sv}: {} vs {d0}",
+            d[k]
+        );
+        assert!(
+            (fp[k] - g0).abs() <= 1e-13 * (1.0 + g0.abs()),
+            "s {sv}: {} vs {g0}",
+            fp[k]
+        );
+    }
+}
