@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from cavityplan import DepthModel, fit_depth_model
-from cavityplan.fitting import fit_absorption_length
+from cavityplan.fitting import fit_absorption_length, fit_absorption_lengths_pooled
 
 
-def blowoff_cavities(rng, ell, cos_list, *, energy_rms=0.05, noise_mm=0.004, n=660):
+def blowoff_cavities(rng, ell, cos_list, *, energy_rms=0.05, noise_mm=0.004, n=660, log_ratio=None):
     """Tuples of cavities under a blow-off law d = ell ln(A e_i cos_i P(s)) (0 below threshold).
 
     P: super-Gaussian core plus halo (not a tansig); e_i: shot-to-shot energy factor.
@@ -19,7 +19,7 @@ def blowoff_cavities(rng, ell, cos_list, *, energy_rms=0.05, noise_mm=0.004, n=6
         e = 1.0 + energy_rms * rng.standard_normal()
         s = rng.uniform(0.0, 1.0, n)
         p = 0.8 * np.exp(-2 * (s / 0.45) ** 3) + 0.2 * np.exp(-2 * s**2 / 0.85**2)
-        ratio = math.exp(0.5 / ell) * e * c * p
+        ratio = math.exp(0.5 / ell if log_ratio is None else log_ratio) * e * c * p
         d = np.where(ratio > 1, ell * np.log(np.maximum(ratio, 1.0)), 0.0) + noise_mm * rng.standard_normal(n)
         s_all.append(s), d_all.append(d), g_all.append(np.full(n, i)), c_all.append(np.full(n, c))
     return (np.concatenate(a) for a in (s_all, d_all, g_all, c_all))
@@ -87,3 +87,42 @@ def test_calibration_family_meets_the_surface_at_30_to_60_degrees():
         inc = math.degrees(math.acos(-float(np.asarray(t.incident_vector) @ t.pre_surface.normal)))
         assert 30.0 <= inc <= 60.0, inc
         assert t.depth_map.max() > 0.2
+
+
+def test_pooled_ordinary_tilts_recover_known_absorption_lengths_within_their_uncertainty():
+    # nine settings of one laser (l 0.11-0.32 mm, the same ln(peak/threshold) = 3.2), six
+    # cavities each at galvo tilts 5-30 degrees: per setting l is noise, pooled it is not
+    rng = np.random.default_rng(21)
+    ls = np.linspace(0.11, 0.32, 9)
+    sets, own = {}, []
+    for k, ell in enumerate(ls):
+        cos_list = np.cos(np.radians(rng.uniform(5, 30, 6)))
+        s, d, g, c = blowoff_cavities(rng, ell, cos_list, n=300, log_ratio=3.2)
+        m = fit_depth_model(s, d, 3, groups=g, seed=0, restarts=2)
+        sets[f"set{k}"] = (m, s, d, g, c)
+        own.append(fit_absorption_length(m, s, d, g, c)["se_mm"] / ell)
+    est = fit_absorption_lengths_pooled(sets)
+    assert est["n_settings"] == 9 and est["n_cavities"] == 54 and est["dof"] == 44
+    assert abs(est["lambda_raw"] - 1 / 3.2) <= 3 * est["lambda_se"], est["lambda_raw"]
+    for k, ell in enumerate(ls):
+        e = est["settings"][f"set{k}"]
+        assert abs(e["raw_mm"] - ell) <= 3 * e["se_mm"] + 0.05 * ell, (k, e["raw_mm"], ell, e["se_mm"])
+        assert e["absorption_length_mm"] == max(e["raw_mm"], 0.0)
+    # the pooled standard error is a fraction of a single setting's
+    assert est["lambda_se"] * 3.2 < 0.5 * float(np.median(own)), (est["lambda_se"] * 3.2, own)
+
+
+def test_pooled_fit_errors_name_the_setting():
+    rng = np.random.default_rng(2)
+    s, d, g, c = blowoff_cavities(rng, 0.2, [1.0, 0.9, 0.8], n=200)
+    m = fit_depth_model(s, d, 1, seed=0, restarts=1)
+    with pytest.raises(ValueError, match="sets"):
+        fit_absorption_lengths_pooled({})
+    with pytest.raises(ValueError, match=r"sets\['b'\]: needs at least two cavities"):
+        fit_absorption_lengths_pooled({"a": (m, s, d, g, c), "b": (m, s[g == 0], d[g == 0], g[g == 0], c[g == 0])})
+    with pytest.raises(ValueError, match=r"sets\['a'\]: cos_theta"):
+        fit_absorption_lengths_pooled({"a": (m, s, d, g, np.full_like(c, 2.0))})
+    with pytest.raises(ValueError, match=r"sets\['a'\]: expected"):
+        fit_absorption_lengths_pooled({"a": (m, s, d)})
+    with pytest.raises(ValueError, match="incidences"):
+        fit_absorption_lengths_pooled({"a": (m, s, d, g, np.full_like(c, 0.9))})

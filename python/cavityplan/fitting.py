@@ -469,27 +469,7 @@ def fit_absorption_length(model, s, d, groups, cos_theta, *, core: float = 0.5) 
         Fewer than three cavities with core tuples, cos theta outside [0.1, 1] or
         varying within a cavity, no spread of cos theta, or ``core`` outside (0, 1).
     """
-    s = as_float_array("s", s, ndim=1)
-    d = as_float_array("d", d, ndim=1)
-    c = as_float_array("cos_theta", cos_theta, ndim=1)
-    g_all = np.asarray(groups)
-    if not (0.0 < core < 1.0):
-        raise ValueError(f"core: expected a value in (0, 1), got {core!r}")
-    if np.any((c < 0.1) | (c > 1.0)):
-        bad = c[(c < 0.1) | (c > 1.0)][0]
-        raise ValueError(f"cos_theta: expected values in [0.1, 1] (incidence up to 84 degrees), got {bad}")
-    f = model(s)
-    fmax = float(f.max())
-    rows = []
-    for gid in np.unique(g_all):
-        m = g_all == gid
-        cg = c[m]
-        if np.ptp(cg) > 1e-9:
-            raise ValueError(f"cos_theta: cavity {gid!r} has varying values ({cg.min()}..{cg.max()}); one value per cavity")
-        sel = m & (f >= core * fmax)
-        if not np.any(sel):
-            continue
-        rows.append({"group": gid.item() if hasattr(gid, "item") else gid, "ln_cos": float(np.log(cg[0])), "offset_mm": float(np.mean(d[sel] - f[sel])), "core_tuples": int(sel.sum())})
+    rows, _ = _core_offsets(model, s, d, groups, cos_theta, core)
     if len(rows) < 3:
         raise ValueError(f"groups: the slope term needs at least three cavities with crater-core tuples, got {len(rows)}")
     g = np.array([r["ln_cos"] for r in rows])
@@ -514,6 +494,137 @@ def fit_absorption_length(model, s, d, groups, cos_theta, *, core: float = 0.5) 
         "ln_cos_spread": float(np.sqrt(sxx / len(rows))),
         "core": float(core),
         "cavities": rows,
+    }
+
+
+def _core_offsets(model, s, d, groups, cos_theta, core, prefix: str = ""):
+    """Per-cavity crater-core offsets o_i = mean(d - f(s)) where f >= core max f, and max f."""
+    s = as_float_array(prefix + "s", s, ndim=1)
+    d = as_float_array(prefix + "d", d, ndim=1)
+    c = as_float_array(prefix + "cos_theta", cos_theta, ndim=1)
+    g_all = np.asarray(groups)
+    if not (s.shape == d.shape == c.shape == g_all.shape):
+        raise ValueError(f"{prefix}s, d, groups, cos_theta: expected one shape, got {s.shape}, {d.shape}, {g_all.shape}, {c.shape}")
+    if not (0.0 < core < 1.0):
+        raise ValueError(f"core: expected a value in (0, 1), got {core!r}")
+    if np.any((c < 0.1) | (c > 1.0)):
+        bad = c[(c < 0.1) | (c > 1.0)][0]
+        raise ValueError(f"{prefix}cos_theta: expected values in [0.1, 1] (incidence up to 84 degrees), got {bad}")
+    f = model(s)
+    fmax = float(f.max())
+    rows = []
+    for gid in np.unique(g_all):
+        m = g_all == gid
+        cg = c[m]
+        if np.ptp(cg) > 1e-9:
+            raise ValueError(f"{prefix}cos_theta: cavity {gid!r} has varying values ({cg.min()}..{cg.max()}); one value per cavity")
+        sel = m & (f >= core * fmax)
+        if not np.any(sel):
+            continue
+        rows.append({"group": gid.item() if hasattr(gid, "item") else gid, "ln_cos": float(np.log(cg[0])), "offset_mm": float(np.mean(d[sel] - f[sel])), "core_tuples": int(sel.sum())})
+    return rows, fmax
+
+
+def fit_absorption_lengths_pooled(sets, *, core: float = 0.5) -> dict:
+    """Absorption lengths of several settings of one laser, from their incidences pooled.
+
+    Why: one ordinary dataset's galvo tilts spread ln(cos theta) by only ~0.04, so the
+    per-setting estimate of :func:`fit_absorption_length` is mostly shot-to-shot noise.
+    Under the blow-off law the crater's central depth is d0_i = l_i ln(F0_i / F_th,i), so
+    l_i = Lambda_i d0_i with Lambda_i = 1 / ln(peak fluence / threshold). Assuming Lambda
+    common to the settings (one laser, one beam; the settings differ in tissue and energy),
+    the normalised core offsets of every cavity of every setting follow one line:
+
+        o_ij / d0_i = a_i + Lambda ln(cos theta_ij) + noise
+
+    (a_i: one intercept per setting, as in the per-setting fit), fitted by OLS on all
+    cavities together; then l_i = Lambda d0_i with d0_i the peak depth of setting i's flat
+    fit. The standard error of Lambda comes from the pooled residual scatter
+    (cavities - settings - 1 degrees of freedom); that of l_i is d0_i times it. The
+    assumption costs the spread of ln(F0 / F_th) over the settings (on the simulator
+    d0 / l is 2.9-3.5 over its nine settings, i.e. +-9 %, see ``docs/slope-model.md``);
+    ``lambda_per_setting`` in the result holds the per-setting slopes so that a user can
+    check it on their data.
+
+    Parameters
+    ----------
+    sets : mapping name -> (model, s, d, groups, cos_theta)
+        Per setting: its flat fit f (:class:`~cavityplan.DepthModel`), its tuples (mm), the
+        cavity of each tuple and the incidence cosine of each tuple's cavity (as
+        :func:`fit_absorption_length`).
+    core : float
+        Core threshold as a share of each setting's peak depth, in (0, 1).
+
+    Returns
+    -------
+    dict
+        ``lambda`` (1/ln(F0/F_th)), ``lambda_raw``, ``lambda_se``, ``dof``, ``n_cavities``,
+        ``n_settings``, ``ln_cos_spread``, ``method`` and ``settings``: per name
+        ``absorption_length_mm`` (clipped at 0), ``raw_mm``, ``se_mm``, ``peak_depth_mm``,
+        ``lambda_per_setting`` and ``cavities`` (as :func:`fit_absorption_length`).
+
+    Raises
+    ------
+    ValueError
+        No settings, a setting with fewer than two cavities with core tuples (naming it),
+        fewer than one degree of freedom, no spread of cos theta within the settings, or
+        the errors of :func:`fit_absorption_length` on a setting's inputs (naming it).
+    """
+    if not hasattr(sets, "items") or len(sets) == 0:
+        raise ValueError("sets: expected a non-empty mapping of setting name -> (model, s, d, groups, cos_theta)")
+    per = {}
+    for name, val in sets.items():
+        try:
+            model, s, d, groups, cos_theta = val
+        except (TypeError, ValueError):
+            raise ValueError(f"sets[{name!r}]: expected (model, s, d, groups, cos_theta)") from None
+        rows, fmax = _core_offsets(model, s, d, groups, cos_theta, core, prefix=f"sets[{name!r}]: ")
+        if len(rows) < 2:
+            raise ValueError(f"sets[{name!r}]: needs at least two cavities with crater-core tuples, got {len(rows)}")
+        if not fmax > 0:
+            raise ValueError(f"sets[{name!r}]: the flat fit cuts nothing (peak depth {fmax})")
+        per[name] = (rows, fmax)
+    num = den = 0.0
+    n = 0
+    for rows, fmax in per.values():
+        g = np.array([r["ln_cos"] for r in rows])
+        y = np.array([r["offset_mm"] for r in rows]) / fmax
+        gc = g - g.mean()
+        num += float(gc @ (y - y.mean()))
+        den += float(gc @ gc)
+        n += len(rows)
+    if den < 1e-12:
+        raise ValueError("cos_theta: no setting has cavities at different incidences; the slope term cannot be fitted")
+    lam = num / den
+    dof = n - len(per) - 1
+    if dof < 1:
+        raise ValueError(f"sets: {n} cavities in {len(per)} settings leave no degree of freedom for the pooled fit")
+    rss = 0.0
+    out = {}
+    for name, (rows, fmax) in per.items():
+        g = np.array([r["ln_cos"] for r in rows])
+        y = np.array([r["offset_mm"] for r in rows]) / fmax
+        res = (y - y.mean()) - lam * (g - g.mean())
+        rss += float(res @ res)
+        gc = g - g.mean()
+        own = float(gc @ (y - y.mean())) / float(gc @ gc) if float(gc @ gc) > 1e-12 else None
+        out[name] = {"peak_depth_mm": fmax, "lambda_per_setting": own, "cavities": rows}
+    se = float(np.sqrt(rss / dof / den))
+    for v in out.values():
+        v["raw_mm"] = lam * v["peak_depth_mm"]
+        v["absorption_length_mm"] = max(v["raw_mm"], 0.0)
+        v["se_mm"] = se * v["peak_depth_mm"]
+    return {
+        "method": "pooled over settings: core offsets / peak depth regressed on ln cos(theta), one intercept per setting, common slope Lambda = 1/ln(F0/F_th); l_i = Lambda d0_i",
+        "lambda": max(lam, 0.0),
+        "lambda_raw": lam,
+        "lambda_se": se,
+        "dof": dof,
+        "n_cavities": n,
+        "n_settings": len(per),
+        "ln_cos_spread": float(np.sqrt(den / n)),
+        "core": float(core),
+        "settings": out,
     }
 
 

@@ -132,6 +132,20 @@ class DepthModel:
             raise ValueError(f"cos_theta: shape {c.shape} does not broadcast to s's {s.shape}") from None
         return self._net.depth_on_surface(np.ascontiguousarray(s), np.ascontiguousarray(c))
 
+    def with_slope_term(self, absorption_length_mm: float | None = None, normal_scale_mm: float | None = None) -> DepthModel:
+        """The same f with another slope term (``None`` keeps the current value).
+
+        The copy keeps ``fit_info_`` (a shallow copy); the caller records where the new
+        values come from. Raises ``ValueError`` on a negative or non-finite value.
+        """
+        m = DepthModel(
+            self.w1, self.b1, self.w2, self.b2, self.s_range, self.d_range,
+            absorption_length_mm=self.absorption_length_mm if absorption_length_mm is None else absorption_length_mm,
+            normal_scale_mm=self.normal_scale_mm if normal_scale_mm is None else normal_scale_mm,
+        )
+        m.fit_info_ = dict(self.fit_info_) if self.fit_info_ is not None else None
+        return m
+
     def params(self) -> dict:
         return {
             "hidden": self.hidden,
