@@ -60,6 +60,14 @@ def test_quick_reproduce_end_to_end(tmp_path):
         for h in (1, 3, 6):
             assert (out / "models" / f"{m['model']}-H{h}.json").exists()
         assert (out / "figures" / f"regression-{m['model']}.png").exists()
+        # the slope term's l is pooled over the settings' training cavities (issue 15) and is
+        # the one the model files carry
+        for h in ("1", "3", "6"):
+            sl = m["slope"][h]
+            assert sl["method"] == "pooled" and sl["n_cavities"] == 3
+            saved = json.loads((out / "models" / f"{m['model']}-H{h}.json").read_text())
+            assert saved["absorption_length_mm"] == sl["absorption_length_mm"]
+            assert saved["fit_info"]["slope"]["pooled"]["n_settings"] == 2
     t2 = json.loads((out / "table2.json").read_text())
     assert [r["model"] for r in t2["models"]] == [m["model"] for m in t1["models"]]
     assert all(r["cases"] == 225 for r in t2["models"])

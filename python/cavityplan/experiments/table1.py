@@ -105,6 +105,57 @@ def fit_model_set(ds: CavityDataset, model: str, *, hidden=HIDDEN, seed: int = 0
     return fits, rows
 
 
+def pool_absorption_lengths(ds: CavityDataset, fits: dict, *, hidden=HIDDEN, train=TRAIN) -> dict:
+    """Replaces each model's per-setting absorption length by the estimate pooled over all
+    settings of the dataset (:func:`cavityplan.fitting.fit_absorption_lengths_pooled`, per H),
+    in place in ``fits``; f is untouched (Table I does not change).
+
+    The per-setting estimate from three training cavities has one degree of freedom; pooled,
+    the nine settings' 27 training cavities have 17. Settings whose incidences are unknown (or
+    fewer than two cavities) keep their own estimate. Returns ``{"pooled": {h: summary},
+    "settings": {name: {h: slope entry}}}`` ({} when fewer than two settings can be pooled).
+    """
+    from ..fitting import fit_absorption_lengths_pooled
+
+    data = {}
+    for name in fits:
+        have = set(ds.indices(name)) if name in set(ds.model.tolist()) else set()
+        tr = [i for i in train if i in have]
+        if len(tr) < 2:
+            continue
+        s, d, idx = ds.select(name, tr)
+        cos = training_incidence(ds, name, idx)
+        if cos is not None:
+            data[name] = (s, d, idx, cos)
+    if len(data) < 2:
+        return {}
+    out = {"pooled": {}, "settings": {}}
+    for h in hidden:
+        try:
+            est = fit_absorption_lengths_pooled({name: (fits[name][h], *data[name]) for name in data if h in fits[name]})
+        except ValueError as exc:
+            out["pooled"][str(h)] = {"skipped": str(exc)}
+            continue
+        out["pooled"][str(h)] = {k: est[k] for k in ("lambda", "lambda_raw", "lambda_se", "dof", "n_cavities", "n_settings")}
+        for name, pe in est["settings"].items():
+            m = fits[name][h]
+            own = (m.fit_info_ or {}).get("slope", {})
+            new = m.with_slope_term(absorption_length_mm=pe["absorption_length_mm"])
+            info = {
+                "absorption_length_mm": pe["absorption_length_mm"],
+                "raw_mm": pe["raw_mm"],
+                "se_mm": pe["se_mm"],
+                "n_cavities": len(pe["cavities"]),
+                "method": est["method"],
+                "pooled": {**out["pooled"][str(h)], "peak_depth_mm": pe["peak_depth_mm"], "lambda_per_setting": pe["lambda_per_setting"]},
+                "per_setting": {k: own.get(k) for k in ("absorption_length_mm", "raw_mm", "se_mm", "n_cavities") if k in own},
+            }
+            new.fit_info_ = {**(m.fit_info_ or {}), "slope": info}
+            fits[name][h] = new
+            out["settings"].setdefault(name, {})[h] = {k: info[k] for k in ("absorption_length_mm", "raw_mm", "se_mm", "n_cavities")} | {"method": "pooled", "per_setting_mm": info["per_setting"].get("raw_mm")}
+    return out
+
+
 def _metrics_dict(vm) -> dict:
     return {
         "undercut": vm.undercut,
@@ -300,6 +351,10 @@ def table1(
         if missing:
             entry["missing_cavities"] = missing
         out_models.append(entry)
+    pooled = pool_absorption_lengths(ds, fits, hidden=hidden) if fits else {}
+    for entry in out_models:
+        for h, est in pooled.get("settings", {}).get(entry["model"], {}).items():
+            entry["slope"][str(h)] = est
     result = {
         "fit": "robust (trimmed refit, not the paper's)" if robust else "paper (Levenberg-Marquardt on all tuples)",
         "columns": {
