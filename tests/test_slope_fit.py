@@ -126,3 +126,22 @@ def test_pooled_fit_errors_name_the_setting():
         fit_absorption_lengths_pooled({"a": (m, s, d)})
     with pytest.raises(ValueError, match="incidences"):
         fit_absorption_lengths_pooled({"a": (m, s, d, g, np.full_like(c, 0.9))})
+
+
+def test_reference_physics_cuts_l_ln_cos_less_on_a_tilted_plane():
+    # the study's second physics (experiments.slope.reference_fire): on the plane z = a x the
+    # central-difference normal is exact, so the cut at the axis is l ln(cos theta) shallower
+    from cavityplan.experiments.slope import REFERENCE_SETTINGS, flat_phantom, reference_fire
+
+    flat = flat_phantom(1.2, 0.02)
+    X, _ = flat.grid()
+    tilted = flat.with_z(0.3 * X)
+    c = [[0.0, 0.0, 0.0]]
+    a = reference_fire(flat, c, "ref-b-mid", seed=4)
+    b = reference_fire(tilted, c, "ref-b-mid", seed=4)
+    i = j = flat.z.shape[0] // 2
+    ell = REFERENCE_SETTINGS["ref-b-mid"][0]
+    cut_flat, cut_tilted = flat.z[i, j] - a.z[i, j], tilted.z[i, j] - b.z[i, j]
+    assert cut_flat > 0.3
+    assert cut_tilted - cut_flat == pytest.approx(ell * math.log(1 / math.sqrt(1.09)), abs=1e-12)
+    np.testing.assert_array_equal(reference_fire(flat, c, "ref-b-mid", seed=4).z, a.z)  # seeded
