@@ -434,6 +434,37 @@ impl DepthNet {
         }
     }
 
+    /// f over a slice into `d` (same length), without f': the arithmetic of [`Self::eval_into`]'s
+    /// value in the same order, so the bits are the same. For the forward kinematics alone.
+    #[inline(always)]
+    pub fn values_into(&self, s: &[f64], d: &mut [f64]) {
+        let mut x = [0.0; BLOCK];
+        for (sb, db) in s.chunks(BLOCK).zip(d.chunks_mut(BLOCK)) {
+            let n = sb.len();
+            let (x, db) = (&mut x[..n], &mut db[..n]);
+            for i in 0..n {
+                x[i] = self.sx * sb[i] + self.ox;
+                db[i] = self.b2;
+            }
+            for h in 0..self.w1.len() {
+                let (w1, b1, w2) = (self.w1[h], self.b1[h], self.w2[h]);
+                if w1 == 0.0 {
+                    let t = tanh_fast(b1);
+                    for v in db.iter_mut() {
+                        *v += w2 * t;
+                    }
+                    continue;
+                }
+                for i in 0..n {
+                    db[i] += w2 * tanh_fast(w1 * x[i] + b1);
+                }
+            }
+            for v in db.iter_mut() {
+                *v = self.dy * *v + self.oy;
+            }
+        }
+    }
+
     /// df/ds, mm per mm.
     #[inline]
     pub fn derivative(&self, s: f64) -> f64 {

@@ -315,6 +315,9 @@ fn run_body(
         points: q,
         jacobian: jac,
     } = out;
+    if jac.is_empty() {
+        return fk_body(pts, c, v, inv_vv, net, depth, s, q);
+    }
     // poison(x) is 0 for a finite x and NaN otherwise: one branch-free sum per output checks
     // every value returned (s, d, q, J), not only the depth.
     let mut chk = 0.0;
@@ -341,6 +344,51 @@ fn run_body(
             for (i, row) in rows.iter_mut().enumerate() {
                 let r = point_jacobian(&b, i, v);
                 chk += r.iter().map(|&x| poison(x)).sum::<f64>();
+                *row = r.map(MaybeUninit::new);
+            }
+        }
+    }
+    chk == 0.0
+}
+
+/// The forward kinematics alone (no Jacobian): only s and f(s) per point (no unit vector
+/// e_hat, no f'), the same arithmetic as [`run_body`]'s for d, s and q, so the same bits.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fk_body(
+    pts: &[[f64; 3]],
+    c: &Vector3<f64>,
+    v: &Vector3<f64>,
+    inv_vv: f64,
+    net: &DepthNet,
+    depth: &mut [MaybeUninit<f64>],
+    s: &mut [MaybeUninit<f64>],
+    q: &mut [MaybeUninit<f64>],
+) -> bool {
+    let mut chk = 0.0;
+    let mut sb = [0.0; BLOCK];
+    let mut db = [0.0; BLOCK];
+    for (k0, pb) in pts.chunks(BLOCK).enumerate().map(|(n, pb)| (n * BLOCK, pb)) {
+        let n = pb.len();
+        let (ss, ds) = (&mut sb[..n], &mut db[..n]);
+        for i in 0..n {
+            let p = &pb[i];
+            let (ax, ay, az) = (p[0] - c.x, p[1] - c.y, p[2] - c.z);
+            let t = (v.x * ax + v.y * ay + v.z * az) * inv_vv;
+            let (ex, ey, ez) = (ax - t * v.x, ay - t * v.y, az - t * v.z);
+            ss[i] = (ex * ex + ey * ey + ez * ez).sqrt();
+        }
+        net.values_into(ss, ds);
+        for i in 0..n {
+            chk += poison(ds[i]) + poison(ss[i]);
+        }
+        put(&mut depth[k0..k0 + n], ds);
+        put(&mut s[k0..k0 + n], ss);
+        if !q.is_empty() {
+            let rows = q[3 * k0..3 * (k0 + n)].as_chunks_mut::<3>().0;
+            for ((row, p), &d) in rows.iter_mut().zip(pb).zip(ds.iter()) {
+                let r = [p[0] + d * v.x, p[1] + d * v.y, p[2] + d * v.z];
+                chk += poison(r[0]) + poison(r[1]) + poison(r[2]);
                 *row = r.map(MaybeUninit::new);
             }
         }

@@ -34,6 +34,10 @@ class PredictedCavity(NamedTuple):
     jacobian: np.ndarray | None = None
 
 
+# tuple.__new__ skips the named tuple's Python-level __new__ (a few hundred ns per call).
+_new = tuple.__new__
+
+
 def _model(model) -> DepthModel:
     if not isinstance(model, DepthModel):
         raise TypeError(f"model: expected a cavityplan.DepthModel, got {type(model).__name__}")
@@ -96,16 +100,16 @@ def predict_cavity(
     TypeError
         ``model`` is not a DepthModel.
     """
-    p, c, v = _inputs(pre_points, center, direction)
     net = _model(model)._net
     if normals is not None:
+        p, c, v = _inputs(pre_points, center, direction)
         q, d, s, jac = _core.forward_on_surface(p, _normals(normals, p.shape[0] if p.ndim == 2 else 0), c, v, net, jacobian)
         return PredictedCavity(q, d, s, jac)
+    # The core takes any array-like (float64 arrays as they are, others through numpy.asarray)
+    # and checks shapes and finiteness, naming the argument.
     if jacobian:
-        q, d, s, jac = _core.forward_jacobian(p, c, v, net, parallel)
-        return PredictedCavity(q, d, s, jac)
-    q, d, s = _core.forward(p, c, v, net, parallel)
-    return PredictedCavity(q, d, s)
+        return _new(PredictedCavity, _core.forward_jacobian(pre_points, center, direction, net, parallel))
+    return _new(PredictedCavity, _core.forward(pre_points, center, direction, net, parallel) + (None,))
 
 
 def cavity_jacobian(pre_points, center, direction, model, *, parallel: bool = True, normals=None) -> np.ndarray:

@@ -4,7 +4,7 @@
 //! for huge pages on large buffers) and written once by the core; below
 //! [`DETACH_MIN`] points the GIL is kept, as releasing it costs more than the work.
 
-use super::convert::{rows, run_core, vector, DETACH_MIN};
+use super::convert::{any_array, rows, run_core, vector, DETACH_MIN};
 use super::depth::PyDepthNet;
 use crate::kinematics::{self, Config, Outputs};
 use numpy::ndarray::{Array1, Array2, Dimension};
@@ -98,12 +98,15 @@ fn internal(what: &str) -> PyErr {
 #[pyo3(signature = (pre_points, center, direction, net, parallel = true))]
 fn forward<'py>(
     py: Python<'py>,
-    pre_points: PyReadonlyArrayDyn<'py, f64>,
-    center: PyReadonlyArrayDyn<'py, f64>,
-    direction: PyReadonlyArrayDyn<'py, f64>,
+    pre_points: &Bound<'py, PyAny>,
+    center: &Bound<'py, PyAny>,
+    direction: &Bound<'py, PyAny>,
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>)> {
+    let pre_points = any_array("pre_points", pre_points)?;
+    let center = any_array("center", center)?;
+    let direction = any_array("direction", direction)?;
     let (q, d, s, _) = evaluate(
         py,
         &pre_points,
@@ -121,12 +124,15 @@ fn forward<'py>(
 #[pyo3(signature = (pre_points, center, direction, net, parallel = true))]
 fn jacobian<'py>(
     py: Python<'py>,
-    pre_points: PyReadonlyArrayDyn<'py, f64>,
-    center: PyReadonlyArrayDyn<'py, f64>,
-    direction: PyReadonlyArrayDyn<'py, f64>,
+    pre_points: &Bound<'py, PyAny>,
+    center: &Bound<'py, PyAny>,
+    direction: &Bound<'py, PyAny>,
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<Arr3<'py>> {
+    let pre_points = any_array("pre_points", pre_points)?;
+    let center = any_array("center", center)?;
+    let direction = any_array("direction", direction)?;
     let (_, _, _, j) = evaluate(
         py,
         &pre_points,
@@ -145,12 +151,15 @@ fn jacobian<'py>(
 #[allow(clippy::type_complexity)]
 fn forward_jacobian<'py>(
     py: Python<'py>,
-    pre_points: PyReadonlyArrayDyn<'py, f64>,
-    center: PyReadonlyArrayDyn<'py, f64>,
-    direction: PyReadonlyArrayDyn<'py, f64>,
+    pre_points: &Bound<'py, PyAny>,
+    center: &Bound<'py, PyAny>,
+    direction: &Bound<'py, PyAny>,
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>, Arr3<'py>)> {
+    let pre_points = any_array("pre_points", pre_points)?;
+    let center = any_array("center", center)?;
+    let direction = any_array("direction", direction)?;
     let (q, d, s, j) = evaluate(
         py,
         &pre_points,
@@ -173,13 +182,17 @@ fn forward_jacobian<'py>(
 #[pyo3(signature = (pre_points, targets, center, direction, net, parallel = true))]
 fn normal_equations<'py>(
     py: Python<'py>,
-    pre_points: PyReadonlyArrayDyn<'py, f64>,
-    targets: PyReadonlyArrayDyn<'py, f64>,
-    center: PyReadonlyArrayDyn<'py, f64>,
-    direction: PyReadonlyArrayDyn<'py, f64>,
+    pre_points: &Bound<'py, PyAny>,
+    targets: &Bound<'py, PyAny>,
+    center: &Bound<'py, PyAny>,
+    direction: &Bound<'py, PyAny>,
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, f64)> {
+    let pre_points = any_array("pre_points", pre_points)?;
+    let targets = any_array("targets", targets)?;
+    let center = any_array("center", center)?;
+    let direction = any_array("direction", direction)?;
     let pts = rows("pre_points", &pre_points)?;
     let tg = rows("targets", &targets)?;
     let cfg = config(&center, &direction)?;
