@@ -327,3 +327,19 @@ def test_stub_matches_built_module():
     names |= {t.target.id for t in tree.body if isinstance(t, ast.AnnAssign) and not t.target.id.startswith("_")}
     public = {n for n in dir(cavityplan._core) if not n.startswith("_")} | {"__version__"}
     assert names - {"__version__"} == public - {"__version__"}
+
+
+def test_fk_alone_gives_the_bits_of_the_fused_pass():
+    # The FK-only kernel skips e_hat and f'; its q, d, s must be the fused pass's, bit for bit,
+    # for blocks of every fill (M not a multiple of the block) and lists as well as arrays.
+    rng = np.random.default_rng(5)
+    model = DepthModel(**GOOD)
+    for m in (1, 63, 64, 65, 660, 1000):
+        pre = rng.uniform(-1.5, 1.5, (m, 3))
+        c, v = rng.uniform(-0.3, 0.3, 3), np.array([0.2, -0.1, -0.97])
+        a = predict_cavity(pre, c, v, model)
+        b = predict_cavity(pre, c, v, model, jacobian=True)
+        for x, y in zip(a[:3], b[:3]):
+            np.testing.assert_array_equal(x, y)
+        assert a.jacobian is None and isinstance(a, cavityplan.PredictedCavity)
+        np.testing.assert_array_equal(predict_cavity(pre.tolist(), list(c), list(v), model).points, a.points)
