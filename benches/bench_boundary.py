@@ -1,6 +1,6 @@
 """What the Python layer costs on top of the Rust core, per argument form (one thread, M = 660).
 
-    python benches/bench_boundary.py [--calls 400]
+    python benches/bench_boundary.py [--calls 400] [--only plan|fk|volume ...]
 
 * ``plan``: median over calls of (wall time of ``cavityplan.plan(...)`` - the core's own
   ``time_s``), for every argument form. The solve is the same; only the wrapping differs.
@@ -187,8 +187,9 @@ def bench_volume(model, calls):
     print("\nvolume_metrics, radial pair with offset centres (0.31, -0.17)")
     print("  (error: max over the five integrals of |ours - reference| / max(V_pred, V_truth); the")
     print("  reference, tests/reference.py at (32, 20, 4), is itself good to ~5e-11 here)")
-    print(f"  {'tol':>7s} {'wall us':>9s} {'core us':>8s} {'nodes':>8s} {'method':>10s} {'max rel err':>12s}")
-    for tol in (1e-6, 1e-8, 1e-10):
+    print(f"  {'tol':>7s} {'wall us':>9s} {'core us':>8s} {'nodes':>8s} {'lines':>6s} {'method':>10s} {'max rel err':>12s}")
+    # tol 1e-1 and 1e-2: the work of the structure alone (the first pass), whatever the accuracy asked.
+    for tol in (1e-1, 1e-2, 1e-6, 1e-8, 1e-10):
         n = max(5, calls // 20)
         ts = []
         for _ in range(n):
@@ -198,7 +199,9 @@ def bench_volume(model, calls):
         vals = np.array([m.v_pred, m.v_truth, m.v_overlap, m.v_under, m.v_over])
         err = np.max(np.abs(vals - ref)) / max(ref[0], ref[1])
         core = 1e6 * getattr(m, "time_s", float("nan"))
-        print(f"  {tol:7.0e} {1e6 * statistics.median(ts):9.1f} {core:8.1f} {m.nodes:8d} {m.method:>10s} {err:12.2e}")
+        print(
+            f"  {tol:7.0e} {1e6 * statistics.median(ts):9.1f} {core:8.1f} {m.nodes:8d} {m.lines:6d} {m.method:>10s} {err:12.2e}"
+        )
 
 
 def reference_offset(p, t):
@@ -218,12 +221,19 @@ def reference_offset(p, t):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=400)
+    ap.add_argument(
+        "--only", choices=("plan", "fk", "volume"), action="append", help="run only these sections (repeatable)"
+    )
     args = ap.parse_args()
+    only = set(args.only or ("plan", "fk", "volume"))
     model, pre, tg, x0 = problem()
     print(f"load average {os.getloadavg()[0]:.2f}; numpy {np.__version__}; cavityplan {cavityplan.__version__}")
-    bench_plan(model, pre, tg, x0, args.calls)
-    bench_fk(model, pre, args.calls)
-    bench_volume(model, args.calls)
+    if "plan" in only:
+        bench_plan(model, pre, tg, x0, args.calls)
+    if "fk" in only:
+        bench_fk(model, pre, args.calls)
+    if "volume" in only:
+        bench_volume(model, args.calls)
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -595,3 +595,20 @@ def test_polar_falls_back_when_no_centre_is_inside_the_roi():
     assert m.method == "cartesian" and m.converged
     with pytest.raises(ValueError, match="method"):
         volume_metrics(a, b, 1.0, method="polar!")
+
+
+def test_metrics_dict_of_the_core_holds_exactly_the_fields():
+    # volume_metrics turns the core's dict into the instance's __dict__ (no dataclass __init__),
+    # which is sound only while the dict's keys are the dataclass's fields, no more, no fewer.
+    from cavityplan import _core
+    from cavityplan.volume import METRIC_FIELDS, VolumeMetrics, _as_field
+
+    model = DepthModel([-2.5], [0.3], [1.1], 0.05, [0.0, 1.5], [0.0, 0.8])
+    p, t = RadialDepth(model), RadialDepth(model, offset=(0.3, 0.1), scale=0.8)
+    for a, b in ((p, p), (p, t)):
+        d = _core.volume_metrics(_as_field("pred", a), _as_field("truth", b), 1.0, 1e-6, 10**7, "auto")
+        assert list(d) == list(METRIC_FIELDS)
+        m = volume_metrics(a, b, tol=1e-6)
+        assert m == VolumeMetrics(**{**m.to_dict(), "time_s": m.time_s}) and m.rel_error >= 0
+        with pytest.raises(AttributeError):
+            m.v_pred = 0.0

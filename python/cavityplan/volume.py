@@ -23,8 +23,9 @@ centred on the beam axis (1-D in r) and iterated over the disk otherwise.
 
 from __future__ import annotations
 
+import math
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -417,6 +418,19 @@ class VolumeMetrics:
         return asdict(self)
 
 
+#: The field names of VolumeMetrics, which the core's result dict holds exactly (tested).
+METRIC_FIELDS = tuple(f.name for f in fields(VolumeMetrics))
+
+
+def _metrics(d: dict) -> VolumeMetrics:
+    """The core's dict as a VolumeMetrics without the frozen dataclass's ``__init__`` (one
+    ``object.__setattr__`` per field, ~3 us of a ~15 us call): the dict becomes the instance's
+    ``__dict__``. ``tests/test_volume.py`` checks that its keys are exactly the fields."""
+    m = object.__new__(VolumeMetrics)
+    object.__setattr__(m, "__dict__", d)
+    return m
+
+
 def _real(arg: str, v) -> float:
     if type(v) is float:
         return v
@@ -483,12 +497,12 @@ def volume_metrics(
     if tol is None:
         tol = DEFAULT_GRID_TOL if "grid" in (p.kind, t.kind) else DEFAULT_TOL
     roi_radius = _real("roi_radius", roi_radius)
-    if not np.isfinite(roi_radius) or roi_radius <= 0:
+    if not math.isfinite(roi_radius) or roi_radius <= 0:
         raise ValueError(f"roi_radius: must be > 0 mm, got {roi_radius}")
     tol = _real("tol", tol)
     if isinstance(max_nodes, bool) or not isinstance(max_nodes, (int, np.integer)) or not 1000 <= max_nodes <= 2**63 - 1:
         raise ValueError(f"max_nodes: must be an integer in [1000, 2**63 - 1], got {max_nodes!r}")
-    m = VolumeMetrics(**_core.volume_metrics(p, t, roi_radius, tol, int(max_nodes), method))
+    m = _metrics(_core.volume_metrics(p, t, roi_radius, tol, int(max_nodes), method))
     if not m.converged:
         warnings.warn(
             f"volume_metrics: tolerance {tol:g} not met within {max_nodes} nodes "
