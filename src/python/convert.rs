@@ -188,3 +188,87 @@ pub fn any_array<'py>(
     a.try_readonly()
         .map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))
 }
+
+/// An input array-like as a float64 ndarray handle: the array itself when it is one, else
+/// `numpy.asarray(obj, dtype="float64")` (a `TypeError` naming `arg` when numpy cannot).
+/// Read with [`rows_of`] / [`vector_of`], which skip numpy's borrow tracking (~0.5 us of the
+/// FK at M = 660).
+pub fn input<'py>(arg: &str, obj: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+    if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
+        return Ok(a.clone());
+    }
+    let py = obj.py();
+    let type_name = obj
+        .get_type()
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_else(|_| "?".into());
+    let conv = py
+        .import("numpy")?
+        .call_method1("asarray", (obj, "float64"))
+        .map_err(|e| {
+            PyTypeError::new_err(format!(
+                "{arg}: expected an array of numbers, got {type_name} ({e})"
+            ))
+        })?;
+    conv.cast_into::<PyArrayDyn<f64>>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{arg}: expected an array of numbers, got {type_name}"
+        ))
+    })
+}
+
+/// [`rows`] of an [`input`] handle, read without numpy's borrow tracking.
+///
+/// Sound because the bindings only read their inputs and never hold a mutable borrow of an
+/// array while a call reads it (their outputs are fresh arrays); as with numpy's own kernels,
+/// a caller that writes to the array from another thread during a call that released the GIL
+/// gets whatever values the core happened to read.
+pub fn rows_of<'a>(arg: &str, a: &'a Bound<'_, PyArrayDyn<f64>>) -> PyResult<Cow<'a, [[f64; 3]]>> {
+    let sh = a.shape();
+    if sh.len() != 2 || sh[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3), got {}",
+            shape_str(sh)
+        )));
+    }
+    if sh[0] == 0 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3) with M >= 1, got (0, 3)"
+        )));
+    }
+    if a.is_c_contiguous() {
+        // SAFETY: see the function's docs (read only, no mutable borrow alive).
+        if let Ok(flat) = unsafe { a.as_slice() } {
+            return Ok(Cow::Borrowed(flat.as_chunks::<3>().0));
+        }
+    }
+    // SAFETY: as above; the view is dropped before this function returns.
+    let v = unsafe { a.as_array() };
+    Ok(Cow::Owned(
+        v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect(),
+    ))
+}
+
+/// [`vector`] of an [`input`] handle, read without numpy's borrow tracking (see [`rows_of`]).
+pub fn vector_of<const N: usize>(arg: &str, a: &Bound<'_, PyArrayDyn<f64>>) -> PyResult<[f64; N]> {
+    let sh = a.shape();
+    if sh.len() != 1 || sh[0] != N {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected ({N},), got {}",
+            shape_str(sh)
+        )));
+    }
+    // SAFETY: see rows_of; the view is dropped before this function returns.
+    let v = unsafe { a.as_array() };
+    let mut out = [0.0; N];
+    for (o, x) in out.iter_mut().zip(v.iter()) {
+        if !x.is_finite() {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: contains a non-finite value ({x})"
+            )));
+        }
+        *o = *x;
+    }
+    Ok(out)
+}

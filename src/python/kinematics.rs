@@ -4,7 +4,7 @@
 //! for huge pages on large buffers) and written once by the core; below
 //! [`DETACH_MIN`] points the GIL is kept, as releasing it costs more than the work.
 
-use super::convert::{any_array, rows, run_core, vector, DETACH_MIN};
+use super::convert::{any_array, input, rows, rows_of, run_core, vector, vector_of, DETACH_MIN};
 use super::depth::PyDepthNet;
 use crate::kinematics::{self, Config, Outputs};
 use numpy::ndarray::{Array1, Array2, Dimension};
@@ -49,15 +49,18 @@ unsafe fn buffer<'a, D: Dimension>(
 #[allow(clippy::type_complexity)]
 fn evaluate<'py>(
     py: Python<'py>,
-    pre_points: &PyReadonlyArrayDyn<'py, f64>,
-    center: &PyReadonlyArrayDyn<'py, f64>,
-    direction: &PyReadonlyArrayDyn<'py, f64>,
+    pre_points: &Bound<'py, PyAny>,
+    center: &Bound<'py, PyAny>,
+    direction: &Bound<'py, PyAny>,
     net: &PyDepthNet,
     parallel: bool,
     (want_q, want_j): (bool, bool),
 ) -> PyResult<(Option<Arr2<'py>>, Arr1<'py>, Arr1<'py>, Option<Arr3<'py>>)> {
-    let pts = rows("pre_points", pre_points)?;
-    let cfg = config(center, direction)?;
+    let pa = input("pre_points", pre_points)?;
+    let pts = rows_of("pre_points", &pa)?;
+    let c = vector_of::<3>("center", &input("center", center)?)?;
+    let v = vector_of::<3>("direction", &input("direction", direction)?)?;
+    let cfg = Config::new(c, v).map_err(super::convert::to_py)?;
     let m = pts.len();
     // SAFETY: fresh C-ordered arrays, uninitialised; evaluate_into writes every element
     // before Ok, and on an error they are dropped without being read.
@@ -104,14 +107,11 @@ fn forward<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>)> {
-    let pre_points = any_array("pre_points", pre_points)?;
-    let center = any_array("center", center)?;
-    let direction = any_array("direction", direction)?;
     let (q, d, s, _) = evaluate(
         py,
-        &pre_points,
-        &center,
-        &direction,
+        pre_points,
+        center,
+        direction,
         net,
         parallel,
         (true, false),
@@ -130,14 +130,11 @@ fn jacobian<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<Arr3<'py>> {
-    let pre_points = any_array("pre_points", pre_points)?;
-    let center = any_array("center", center)?;
-    let direction = any_array("direction", direction)?;
     let (_, _, _, j) = evaluate(
         py,
-        &pre_points,
-        &center,
-        &direction,
+        pre_points,
+        center,
+        direction,
         net,
         parallel,
         (false, true),
@@ -157,14 +154,11 @@ fn forward_jacobian<'py>(
     net: &PyDepthNet,
     parallel: bool,
 ) -> PyResult<(Arr2<'py>, Arr1<'py>, Arr1<'py>, Arr3<'py>)> {
-    let pre_points = any_array("pre_points", pre_points)?;
-    let center = any_array("center", center)?;
-    let direction = any_array("direction", direction)?;
     let (q, d, s, j) = evaluate(
         py,
-        &pre_points,
-        &center,
-        &direction,
+        pre_points,
+        center,
+        direction,
         net,
         parallel,
         (true, true),
