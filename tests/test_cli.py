@@ -70,6 +70,11 @@ def test_tuples_from_reconstructions_follow_the_depth_model(work, tmp_path, caps
     err = ds.d - depth_ref(PARAMS, ds.s)
     assert np.max(np.abs(err)) < 0.01 and np.sqrt(np.mean(err**2)) < 0.002, (np.max(np.abs(err)), np.sqrt(np.mean(err**2)))
     assert "wrote 1980 tuples of 3 cavities" in capsys.readouterr().out
+    # Beside the CSV: each cavity's estimated centre, beam and local plane (the slope fit's incidences).
+    side = json.loads((tmp_path / "tuples.cavities.json").read_text())
+    assert side["format"] == "cavityplan-tuple-cavities" and [c["index"] for c in side["cavities"]] == [1, 2, 3]
+    np.testing.assert_allclose(side["cavities"][2]["incident_vector"], _beam(25), atol=1e-12)
+    np.testing.assert_allclose(side["cavities"][2]["center_mm"], [-0.1, 0.08, 0.0], atol=0.01)
     # Numbering and sampling options: --first-index, --samples; same seed, same bytes.
     out2 = tmp_path / "t2.csv"
     assert main(["tuples", str(recs[0]), "--first-index", "7", "--samples", "100", "--out", str(out2)]) == 0
@@ -118,6 +123,20 @@ def test_fit_recovers_the_depth_model(tuples_csv, tmp_path, capsys):
     assert info["hidden"] == 1 and info["data"] == {"source": str(tuples_csv), "setting": "lab-a", "cavities": [1, 2, 3], "tuples": 1980}
     assert info["n_val"] == round(0.2 * 1980)
     assert "RMSE" in capsys.readouterr().out
+
+
+def test_fit_slope_term_from_the_cavities_incidences(tuples_csv, tmp_path, capsys):
+    out = tmp_path / "m.json"
+    assert main(["fit", str(tuples_csv), "--slope", "--out", str(out)]) == 0
+    slope = DepthModel.load(out).fit_info_["slope"]
+    assert slope["n_cavities"] == 3
+    # The cavities were cut by the flat model (no slope): the estimate is ~0 within its standard error.
+    assert abs(slope["raw_mm"]) <= 3 * slope["se_mm"] + 1e-3, slope
+    assert "absorption length" in capsys.readouterr().out
+    bare = tmp_path / "bare.csv"
+    bare.write_bytes(tuples_csv.read_bytes())  # the CSV without its .cavities.json
+    assert main(["fit", str(bare), "--slope", "--out", str(tmp_path / "m2.json")]) == 2
+    assert "bare.cavities.json" in capsys.readouterr().err
 
 
 def test_fit_options_hold(tuples_csv, tmp_path):

@@ -657,6 +657,76 @@ class CavityDataset:
                     raise ValueError(f"{path}:{line}: non-finite s_mm or d_mm")
         return cls(np.array(model, str), np.array(index, int), np.array(s, float), np.array(d, float))
 
+    def extend(self, other: CavityDataset) -> None:
+        """Appends the tuples and cavity metadata of ``other``.
+
+        Raises
+        ------
+        ValueError
+            A cavity of ``other`` is already in this dataset.
+        """
+        both = sorted(set(self.cavities) & set(other.cavities))
+        if both:
+            raise ValueError(f"cavity {both[0][0]!r} #{both[0][1]}: already in the dataset")
+        self.model = np.concatenate([self.model, other.model])
+        self.index = np.concatenate([self.index, other.index])
+        self.s = np.concatenate([self.s, other.s])
+        self.d = np.concatenate([self.d, other.d])
+        self.cavities.update(other.cavities)
+
+    def incidence(self, setting: str, idx) -> np.ndarray | None:
+        """cos theta = -v_c . v_N of each tuple's cavity (``idx``: the tuples' cavity indices), or None
+        when any of those cavities lacks its incident vector or local plane normal in :attr:`cavities`."""
+        idx = np.asarray(idx)
+        out = np.empty(idx.shape[0])
+        for i in np.unique(idx):
+            meta = self.cavities.get((setting, int(i)))
+            if not meta or "plane_normal" not in meta or "incident_vector" not in meta:
+                return None
+            v = np.asarray(meta["incident_vector"], float)
+            n = np.asarray(meta["plane_normal"], float)
+            out[idx == i] = -float(v @ n) / (np.linalg.norm(v) * np.linalg.norm(n))
+        return out
+
+    #: ``format`` of the per-cavity metadata file beside a tuples CSV (:meth:`save_cavities`).
+    CAVITIES_FORMAT = "cavityplan-tuple-cavities"
+
+    def save_cavities(self, path, *, overwrite: bool = False) -> Path:
+        """Writes :attr:`cavities` (estimated centre, incident vector, local plane of each cavity) as JSON.
+
+        The CSV holds the tuples only; this file keeps what the slope term's fit needs (each
+        cavity's incidence). Raises ``FileExistsError`` if ``path`` exists and not ``overwrite``.
+        """
+        import json
+
+        from ._files import atomic_write
+
+        rows = [{"setting": k[0], "index": int(k[1]), **v} for k, v in self.cavities.items()]
+        return atomic_write(Path(path), json.dumps({"format": self.CAVITIES_FORMAT, "version": 1, "cavities": rows}, indent=1) + "\n", overwrite=overwrite)
+
+    def load_cavities(self, path) -> None:
+        """Reads a file written by :meth:`save_cavities` into :attr:`cavities`; errors name the file and field."""
+        from ._files import read_json
+
+        d = read_json(path, what="tuple-cavities file")
+        if not isinstance(d, dict) or d.get("format") != self.CAVITIES_FORMAT:
+            raise ValueError(f"{path}: field 'format' must be {self.CAVITIES_FORMAT!r}")
+        rows = d.get("cavities")
+        if not isinstance(rows, list):
+            raise ValueError(f"{path}: field 'cavities' must be a list")
+        for i, r in enumerate(rows):
+            if not isinstance(r, dict) or not isinstance(r.get("setting"), str) or isinstance(r.get("index"), bool) or not isinstance(r.get("index"), int):
+                raise ValueError(f"{path}: cavities[{i}]: needs 'setting' (a string) and 'index' (an integer)")
+            meta = {}
+            for key in ("center_mm", "incident_vector", "plane_point_mm", "plane_normal"):
+                v = r.get(key)
+                if v is None:
+                    continue
+                if not (isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+                    raise ValueError(f"{path}: cavities[{i}].{key}: expected 3 finite numbers")
+                meta[key] = [float(c) for c in v]
+            self.cavities[(r["setting"], r["index"])] = meta
+
 
 # ------------------------------------------------------------------ a whole dataset
 

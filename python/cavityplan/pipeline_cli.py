@@ -92,6 +92,7 @@ def _tuples(args: argparse.Namespace) -> int:
     from .dataset import CavityDataset, process_cavity, process_dataset
 
     out = _check_output(Path(args.out), args.inputs, overwrite=args.overwrite, suffixes=(".csv",))
+    side = _check_output(cavities_file(out), args.inputs, overwrite=args.overwrite, suffixes=(".json",), option="--out (its cavities file)")
     ds = CavityDataset.empty()
     index = args.first_index
     failures = []
@@ -102,10 +103,10 @@ def _tuples(args: argparse.Namespace) -> int:
                 p, seed=args.seed, method=args.method, surface=args.surface, roi_radius=args.roi_radius, progress=not args.no_progress
             )  # fmt: skip
             failures += [f"{r.path}: {r.error}" for r in records if r.error]
-            for key in sub.cavities:
-                if key in ds.cavities:
-                    raise ValueError(f"{p}: cavity {key[0]!r} #{key[1]} is already in the tuples (from an earlier input)")
-            _merge(ds, sub)
+            try:
+                ds.extend(sub)
+            except ValueError as exc:
+                raise ValueError(f"{p}: {exc} (from an earlier input)") from None
             continue
         rec = _load_reconstruction(p)
         v = np.asarray(args.incident_vector, float) if args.incident_vector is not None else rec["incident_vector"]
@@ -124,19 +125,17 @@ def _tuples(args: argparse.Namespace) -> int:
     if len(ds) == 0:
         raise ValueError("no tuples: every input failed" + "".join(f"\n  {f}" for f in failures))
     ds.save_csv(out, overwrite=args.overwrite)
+    ds.save_cavities(side, overwrite=args.overwrite)
     for f in failures:
         print(f"skipped {f}")
-    print(f"wrote {len(ds)} tuples of {len(ds.cavities)} cavities ({', '.join(ds.models)}) to {out}")
+    print(f"wrote {len(ds)} tuples of {len(ds.cavities)} cavities ({', '.join(ds.models)}) to {out} (and {side.name}: each cavity's centre, beam and local plane)")
     return 0
 
 
-def _merge(ds, sub) -> None:
-    """Appends the tuples of CavityDataset ``sub`` to ``ds`` (cavity metadata kept)."""
-    ds.model = np.concatenate([ds.model, sub.model])
-    ds.index = np.concatenate([ds.index, sub.index])
-    ds.s = np.concatenate([ds.s, sub.s])
-    ds.d = np.concatenate([ds.d, sub.d])
-    ds.cavities.update(sub.cavities)
+def cavities_file(tuples_csv) -> Path:
+    """The per-cavity metadata file beside a tuples CSV: ``tuples.csv`` -> ``tuples.cavities.json``."""
+    p = Path(tuples_csv)
+    return p.with_name(p.stem + ".cavities.json")
 
 
 # ------------------------------------------------------------------ fit
@@ -158,6 +157,8 @@ def _fit(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{src}: a folder without dataset.json; give a tuples CSV (cavityplan tuples) or a dataset folder")
     else:
         ds = CavityDataset.load_csv(src)
+        if cavities_file(src).is_file():
+            ds.load_cavities(cavities_file(src))
     settings = ds.models
     if not settings:
         raise ValueError(f"{src}: no tuples")
@@ -170,9 +171,16 @@ def _fit(args: argparse.Namespace) -> int:
     s, d, idx = ds.select(setting, cavities)
     groups = idx if np.unique(idx).size >= 2 else None
     val = 0.0 if args.no_early_stopping else args.val_fraction
+    slope = {}
+    if args.slope:
+        cos = ds.incidence(setting, idx)
+        if cos is None:
+            where = f"{cavities_file(src)} (written by 'cavityplan tuples')" if src.suffix.lower() == ".csv" else str(src)
+            raise ValueError(f"--slope: the incidence of every cavity is needed; {where} does not give it")
+        slope = {"cos_theta": cos}
     model = DepthModel.fit(
         s, d, args.hidden, seed=args.seed, restarts=args.restarts, val_fraction=val, max_fail=args.max_fail, epochs=args.epochs,
-        groups=groups, robust=args.robust,
+        groups=groups, robust=args.robust, **slope,
     )  # fmt: skip
     info = model.fit_info_
     info["data"] = {"source": str(src), "setting": setting, "cavities": [int(i) for i in sorted(set(idx.tolist()))], "tuples": int(s.size)}
@@ -183,6 +191,9 @@ def _fit(args: argparse.Namespace) -> int:
         f"RMSE {math.sqrt(float(np.mean(r * r))):.4f} mm, MAE {float(np.mean(np.abs(r))):.4f} mm on them; "
         f"{info['epochs']} epochs ({info['stop_reason']}), best epoch {info['best_epoch']}, restart {info['chosen_restart']} (of 0-{args.restarts - 1}) chosen"
     )
+    if args.slope:
+        est = info["slope"]
+        print(f"slope term: absorption length {est['absorption_length_mm']:.4f} mm (standard error {est.get('se_mm', float('nan')):.4f} mm, {est.get('n_cavities')} cavities)")
     print(f"wrote {out}")
     return 0
 
@@ -422,7 +433,7 @@ def add_parsers(sub) -> None:
         "A folder with dataset.json is reconstructed and processed whole (its own settings and indices).",
     )
     t.add_argument("inputs", nargs="+", metavar="RECON", help="reconstruction folders (or reconstruction.npz), or dataset folders")
-    t.add_argument("--out", required=True, help="output tuples CSV (columns model,index,s_mm,d_mm)")
+    t.add_argument("--out", required=True, help="output tuples CSV (columns model,index,s_mm,d_mm); beside it OUT-stem.cavities.json (each cavity's centre, beam, local plane)")
     t.add_argument("--setting", default="lab", help="laser setting (tissue + energy) of the reconstructions, the CSV's 'model' column (default: lab)")
     t.add_argument("--first-index", type=number(int, min=0, max=10**9, what="an index"), default=1, help="cavity index of the first RECON (default 1)")
     t.add_argument("--incident-vector", type=FINITE_MM, nargs=3, metavar=("VX", "VY", "VZ"), default=None, help="the beam direction (default: each scan's laser.incident_vector)")
@@ -452,6 +463,7 @@ def add_parsers(sub) -> None:
     f.add_argument("--no-early-stopping", action="store_true", help="train on all tuples to convergence or --epochs")
     f.add_argument("--restarts", type=number(int, min=1, max=1000, what="a number of restarts"), default=5, help="initialisations tried; the best validation error wins (default 5)")
     f.add_argument("--robust", action="store_true", help="trimmed refit against failed reconstructions (not the paper's fit)")
+    f.add_argument("--slope", action="store_true", help="also fit the slope term's absorption length from the cavities' incidences (needs 3+ cavities shot at different angles; the tuples' .cavities.json or a dataset)")
     f.add_argument("--seed", type=SEED, default=0, help="seed of the split and the initialisations (default 0)")
     f.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     f.add_argument("--no-progress", action="store_true", help="no progress bar (dataset input)")

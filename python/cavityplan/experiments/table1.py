@@ -62,16 +62,9 @@ def regression_errors(model: DepthModel, s, d) -> dict:
 
 
 def training_incidence(ds: CavityDataset, model: str, idx) -> np.ndarray | None:
-    """cos theta = -v_c . n of each tuple's cavity (from ``ds.cavities``), or None if unknown."""
-    out = np.empty(len(idx))
-    for i in np.unique(idx):
-        meta = ds.cavities.get((model, int(i)))
-        if not meta or "plane_normal" not in meta or "incident_vector" not in meta:
-            return None
-        v = np.asarray(meta["incident_vector"], float)
-        n = np.asarray(meta["plane_normal"], float)
-        out[idx == i] = -float(v @ n) / (np.linalg.norm(v) * np.linalg.norm(n))
-    return out
+    """cos theta = -v_c . n of each tuple's cavity (from ``ds.cavities``), or None if unknown
+    (:meth:`cavityplan.dataset.CavityDataset.incidence`)."""
+    return ds.incidence(model, idx)
 
 
 def fit_model_set(ds: CavityDataset, model: str, *, hidden=HIDDEN, seed: int = 0, train=TRAIN, test=TEST, restarts: int = 5, robust: bool = False, slope: bool = True):
