@@ -275,6 +275,7 @@ def plan_resection(
     max_iter: int = 400,
     refine_iter: int = 3,
     reseat_passes: int = 0,
+    ftol: float | None = None,
 ) -> ResectionPlan:
     """Plans the shots that carve ``target`` out of ``surface`` without crossing ``floor``.
 
@@ -303,6 +304,9 @@ def plan_resection(
         Cost weight of overcut, pseudo-Huber scale (mm), the smallest cost decrease for which a
         shot pays (mm^3; default 1e-3 of the empty plan's cost), the Gauss-Newton iteration
         limit, iterations per insertion, re-seating passes.
+    ftol : float, optional
+        Convergence of a joint refinement: an accepted step lowering the cost by less than this
+        fraction of it (default: the core's, ``docs/resection-planner.md``).
 
     Returns
     -------
@@ -365,6 +369,7 @@ def plan_resection(
         max_iter=int(max_iter),
         refine_iter=int(refine_iter),
         reseat_passes=int(reseat_passes),
+        ftol=None if ftol is None else float(ftol),
     )
     shots = [
         {"center_mm": [float(v) for v in c], "incident_vector": [float(v) for v in d], "model": int(m)}

@@ -124,7 +124,7 @@ fn reach_radius(net: PyRef<'_, PyDepthNet>) -> f64 {
 /// The resection planner (see `crate::resection::plan`). Target and floor are on the surface's
 /// grid (NaN: absent). Returns a dict that `cavityplan.resection` wraps in `ResectionPlan`.
 #[pyfunction]
-#[pyo3(signature = (grid, z, target, floor, nets, *, max_shots, max_tilt_deg, floor_margin, overcut_weight, delta, min_gain, max_iter, refine_iter, reseat_passes))]
+#[pyo3(signature = (grid, z, target, floor, nets, *, max_shots, max_tilt_deg, floor_margin, overcut_weight, delta, min_gain, max_iter, refine_iter, reseat_passes, ftol=None))]
 #[allow(clippy::too_many_arguments)]
 fn plan_resection<'py>(
     py: Python<'py>,
@@ -142,6 +142,7 @@ fn plan_resection<'py>(
     max_iter: usize,
     refine_iter: usize,
     reseat_passes: usize,
+    ftol: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let (zs, ny, nx) = map2("surface", &z)?;
     let (ts, tny, tnx) = map2("target", &target)?;
@@ -173,6 +174,7 @@ fn plan_resection<'py>(
         max_iter,
         refine_iter,
         reseat_passes,
+        ftol: ftol.unwrap_or(Settings::default().ftol),
         ..Settings::default()
     };
     let r = detached(py, move || {

@@ -86,7 +86,9 @@ pub struct Settings {
     /// Initial trust radius on axis-point moves (mm). Default 0.1.
     pub trust_radius: f64,
     /// Refinement convergence: an accepted step whose relative decrease of C is below `ftol`, or
-    /// a trust radius below `xtol` (mm). Defaults 1e-4 and 1e-7.
+    /// a trust radius below `xtol` (mm). Defaults 1e-3 and 1e-7 (1e-3: on 16 held-out cases,
+    /// seeds 1 and 2 of `simulate-resection`, the mean predicted dice of 1e-4 and 1e-3 agree to
+    /// 4e-4 with a third fewer Gauss-Newton iterations; docs/resection-planner.md).
     pub ftol: f64,
     pub xtol: f64,
 }
@@ -104,7 +106,7 @@ impl Default for Settings {
             refine_iter: 3,
             reseat_passes: 0,
             trust_radius: 0.1,
-            ftol: 1e-4,
+            ftol: 1e-3,
             xtol: 1e-7,
         }
     }
