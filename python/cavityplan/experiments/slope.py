@@ -464,7 +464,7 @@ def figure(res: dict, path: Path) -> None:
         for v in VARIANTS:
             if v not in summ[str(ns[0])]:
                 continue
-            a.plot(ns, [summ[str(n)][v] for n in ns], "o-" if v in ORDINARY else "s--", ms=3.5, label=v)
+            a.plot(ns, [summ[str(n)][v] for n in ns], "o-" if v in ORDINARY else "s--", ms=3.5, label=v, color=f"C{VARIANTS.index(v)}")
         a.axhline(0.92, color="0.7", lw=0.8, ls="--")
         a.axhline(0.88, color="0.7", lw=0.8, ls=":")
         a.set_xlabel("overlapping vertical shots")
