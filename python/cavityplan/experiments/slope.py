@@ -160,6 +160,43 @@ def sequence_scores(models: dict, setting: str, n_shots: int, seed: int) -> dict
     return {"shots": n_shots, "seed": seed, **predict_variants(models, pre, centers, sim)}
 
 
+def profile_ratio_check(fits: dict, settings) -> dict:
+    """Do the crater profiles of one laser give the ratios of the l_i? Fits the binned mean
+    profiles D_i(s) (0.02 mm bins, where D_i >= 0.3 max D_i) as a_i + k_i q(s / lambda_i)
+    with one even polynomial q(x) = sum_m c_m x^(2m), m = 1..4, for all settings; without
+    (lambda_i = 1) and with the lateral stretch. Returns k_i / k_ref against l_i / l_ref
+    (ref: the middle setting)."""
+    from scipy.optimize import least_squares
+
+    bins = np.linspace(0.0, 1.0, 51)
+    bc = 0.5 * (bins[1:] + bins[:-1])
+    prof, ls = [], []
+    for st in settings:
+        s, d = fits[st]["tuples"][0], fits[st]["tuples"][1]
+        k = np.clip(np.digitize(s, bins) - 1, 0, 49)
+        prof.append([float(d[k == j].mean()) if np.any(k == j) else np.nan for j in range(50)])
+        ls.append(fits[st]["true_l_mm"])
+    P, L = np.array(prof), np.array(ls)
+    n, ref = len(settings), len(settings) // 2
+    mask = np.isfinite(P) & (P >= 0.3 * np.nanmax(P, axis=1, keepdims=True))
+    P0 = np.where(np.isfinite(P), P, 0.0)
+
+    def model(p, stretch):
+        a, k = p[:n], np.exp(p[n : 2 * n] - p[n + ref])
+        lam = np.exp(p[2 * n : 3 * n] - p[2 * n + ref]) if stretch else np.ones(n)
+        c = p[3 * n :] if stretch else p[2 * n :]
+        x = (bc[None, :] / lam[:, None]) ** 2
+        return a[:, None] + k[:, None] * sum(c[m] * x ** (m + 1) for m in range(len(c)))
+
+    out = {"settings": list(settings), "true_ratio": (L / L[ref]).tolist()}
+    for stretch in (False, True):
+        p0 = np.concatenate([P0[:, 0], np.zeros(n), np.zeros(n) if stretch else [], [-1.0, 0.0, 0.0, 0.0]])
+        r = least_squares(lambda p, st=stretch: ((model(p, st) - P0) * mask).ravel(), p0)
+        k = np.exp(r.x[n : 2 * n] - r.x[n + ref])
+        out["stretch" if stretch else "shared"] = (k / (L / L[ref]) - 1.0).tolist()
+    return out
+
+
 # ----------------------------------------------------------------------------- second physics
 
 #: The reference physics' settings: (absorption length mm, energy J) per name. l does not
@@ -383,6 +420,7 @@ def run(*, settings=("agar-0.5-mid", "agar-1.5-high", "agar-2.5-low"), seeds=(0,
         seq.append({"setting": st, **sequence_scores(models_of[st], st, n, sd)})
     res = {
         "fresnel": fresnel_check(),
+        "profile_ratios": profile_ratio_check(fits, l_settings),
         "absorption_length": l_rows,
         "pooled": {k: v for k, v in pooled.items() if k != "settings"},
         "sequences": seq,
@@ -426,6 +464,10 @@ def markdown(res: dict) -> str:
     for r in res["absorption_length"]:
         a, p, b = r["slope"], r["pooled"], r["slope+calibration"]
         lines.append(f"| {r['setting']} | {r['true_l_mm']:.3f} | {a['raw_mm']:.3f} +- {a['se_mm']:.3f} | {p['raw_mm']:.3f} +- {p['se_mm']:.3f} | {b['raw_mm']:.3f} +- {b['se_mm']:.3f} |")
+    lines += ["", "Peak depth over true l (d0 / l = ln(F0/F_th) of the blow-off law; the pooled fit takes it common): " + ", ".join(f"{r['setting']} {r['pooled']['peak_depth_mm'] / r['true_l_mm']:.2f}" for r in res["absorption_length"]) + "."]
+    pr = res.get("profile_ratios")
+    if pr:
+        lines += ["", "Profile-shape ratios (one beam term q for all settings; error of k_i/k_ref against l_i/l_ref): shared q " + ", ".join(f"{100 * e:+.0f} %" for e in pr["shared"]) + "; with a lateral stretch " + ", ".join(f"{100 * e:+.0f} %" for e in pr["stretch"]) + "."]
     lines += ["", f"Pooled: Lambda = 1/ln(F0/F_th) = {pl['lambda_raw']:.4f} +- {pl['lambda_se']:.4f} ({pl['n_cavities']} cavities, {pl['n_settings']} settings, {pl['dof']} dof, ln cos spread {pl['ln_cos_spread']:.3f}).", ""]
     lines += _dice_tables(f"Removal dice (predicted vs simulated), mean (minimum) over settings {', '.join(res['settings'])} and seeds {res['seeds']}:", res["mean_dice"])
     if res.get("dataset_seeds"):
