@@ -369,13 +369,21 @@ def dataset_seed_study(dataset_seeds, *, l_settings, settings, seeds, shots=(5, 
     return out
 
 
+def load_average():
+    from .provenance import load_average as la
+
+    return la()
+
+
 def run(*, settings=("agar-0.5-mid", "agar-1.5-high", "agar-2.5-low"), seeds=(0, 1, 2), shots=SHOTS, l_settings=None, progress: bool = True, fits_dir=None, reference: bool = True, dataset_seeds=()) -> dict:
     """The whole study; see the module docstring. ``fits_dir`` keeps the fitted models."""
     from tqdm import tqdm
 
     from ..fitting import fit_absorption_lengths_pooled
     from ..simulate import MODELS
+    from .provenance import provenance
 
+    prov = provenance()
     l_settings = list(MODELS) if l_settings is None else list(l_settings)
     t0 = time.perf_counter()
     fits = {}
@@ -433,6 +441,8 @@ def run(*, settings=("agar-0.5-mid", "agar-1.5-high", "agar-2.5-low"), seeds=(0,
     if reference:
         res["reference"] = reference_study(seeds=seeds, shots=shots, progress=progress)
     res["seconds"] = time.perf_counter() - t0
+    res["provenance"] = prov
+    res["load_average_end"] = load_average()
     return res
 
 
@@ -459,7 +469,10 @@ def _dice_tables(title: str, summary: dict) -> list[str]:
 
 def markdown(res: dict) -> str:
     pl = res["pooled"]
-    lines = ["# Slope-aware depth model: study", "", "Absorption length l per setting (mm): simulator's own value; fitted from 6 ordinary cavities per setting; pooled over the ordinary cavities of all settings; per setting with 6 calibration cavities (30-60 deg); raw (unclipped) value +- one standard error.", ""]
+    from .provenance import markdown_stamp
+
+    stamp = [markdown_stamp(res["provenance"], load_after=res.get("load_average_end")).strip(), f"Wall time {res['seconds']:.0f} s.", ""] if "provenance" in res else []
+    lines = ["# Slope-aware depth model: study", "", *stamp, "Absorption length l per setting (mm): simulator's own value; fitted from 6 ordinary cavities per setting; pooled over the ordinary cavities of all settings; per setting with 6 calibration cavities (30-60 deg); raw (unclipped) value +- one standard error.", ""]
     lines += ["| setting | true l | ordinary, per setting | ordinary, pooled | + calibration |", "|---|---|---|---|---|"]
     for r in res["absorption_length"]:
         a, p, b = r["slope"], r["pooled"], r["slope+calibration"]
