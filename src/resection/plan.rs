@@ -282,10 +282,13 @@ fn rho(e: f64, d: f64) -> f64 {
 
 impl<'a, M: SurfaceDepth> Ctx<'a, M> {
     fn params(&self) -> Params {
+        // Vertical shots: each shot's tangents through its own cut only (exact without a
+        // slope term; with one, what a later shot's cut adds through the surface normal is left
+        // out of the Jacobian: every step is still checked on the exact composition).
         if self.tilt {
             Params::PositionTilt
         } else {
-            Params::Position
+            Params::PositionOwn
         }
     }
 

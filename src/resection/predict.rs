@@ -365,13 +365,18 @@ pub enum Params {
     Position,
     /// Axis point x, y and tilt tx, ty (4 per shot).
     PositionTilt,
+    /// Axis point x, y (2 per shot), each shot's tangents through its own cut only: what a later
+    /// vertical shot adds to an earlier shot's tangent through the surface normal (the slope
+    /// term) is left out. An approximate Jacobian, for a planner that checks every step on the
+    /// exact composition; without a slope term it equals `Position`.
+    PositionOwn,
 }
 
 impl Params {
     pub fn per_shot(&self) -> usize {
         match self {
             Params::None => 0,
-            Params::Position => 2,
+            Params::Position | Params::PositionOwn => 2,
             Params::PositionTilt => 4,
         }
     }
@@ -768,7 +773,11 @@ pub fn compose<M: SurfaceDepth>(
             for (t, patch) in tangents.iter_mut().enumerate() {
                 let own = owner[t] == k;
                 let inter = patch.b.intersect(&bx);
-                if !own && (inter.is_empty() || (!any_slope && vertical && !patch.lateral)) {
+                if !own
+                    && (inter.is_empty()
+                        || (!any_slope && vertical && !patch.lateral)
+                        || (params == Params::PositionOwn && vertical && !patch.lateral))
+                {
                     continue;
                 }
                 if any_slope {
@@ -776,9 +785,18 @@ pub fn compose<M: SurfaceDepth>(
                     let grown = patch.b.dilate(1 + kx.max(ky), grid).intersect(&bx);
                     patch.grow(grown);
                 }
+                let (dcp, dvp) = if own {
+                    pd[t % per]
+                } else {
+                    ([0.0; 3], [0.0; 3])
+                };
+                // A shot's own tangent is zero on the surface it lands on, so the normal's
+                // derivative vanishes there; with a fixed direction (dv = 0) cos theta then does
+                // not move with the shot's own parameters at all.
+                let still_normal = own && dvp == [0.0; 3];
                 // Window means of the tangent's per-spacing differences (same nodes, same
                 // counts as the values: the mean of the derivative is the derivative of the mean).
-                let dsums = if smooth && any_slope {
+                let dsums = if smooth && any_slope && !still_normal {
                     let pr = &*patch;
                     Some(BoxSums::build(eb, |i, j| {
                         if !pts[i * nx + j][2].is_finite() {
@@ -804,11 +822,6 @@ pub fn compose<M: SurfaceDepth>(
                 } else {
                     None
                 };
-                let (dcp, dvp) = if own {
-                    pd[t % per]
-                } else {
-                    ([0.0; 3], [0.0; 3])
-                };
                 let mut upd: Vec<(usize, [f64; 3])> = Vec::with_capacity(dep.len());
                 for (e_k, &(idx, d, gs, gc, u, s)) in dep.iter().enumerate() {
                     let (i, j) = (idx / nx, idx % nx);
@@ -822,7 +835,7 @@ pub fn compose<M: SurfaceDepth>(
                         dsv = dot(&sh, &sub(&tp, &dcp)) - ve * dot(&sh, &dvp);
                     }
                     let mut dcos = 0.0;
-                    if gc != 0.0 {
+                    if gc != 0.0 && !still_normal {
                         let (a, b, da, db) = if let (Some(ds), Some(&(a, b))) =
                             (&dsums, frames.get(e_k))
                         {

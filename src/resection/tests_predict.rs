@@ -450,3 +450,51 @@ fn flat_batch_matches_depth_on_surface() {
         );
     }
 }
+
+#[test]
+fn own_tangents_equal_the_full_ones_without_a_slope_term() {
+    // PositionOwn leaves out only what a later vertical shot adds to an earlier shot's tangent
+    // through the normal: without a slope term that is nothing, so the tangents agree exactly;
+    // with one, the shots' own tangents are those of Position where no later shot overlaps.
+    let g = Grid::new(-1.0, -1.0, 0.02, 0.02, 101, 101).unwrap();
+    let z = wavy(&g);
+    let flat = Bump {
+        depth: 0.1,
+        radius: 0.4,
+        kappa: 0.0,
+    };
+    let shots: Vec<Shot> = [[0.0, 0.0], [0.25, 0.1], [-0.3, 0.2]]
+        .iter()
+        .map(|c| Shot {
+            axis_point: [c[0], c[1], 0.5],
+            direction: [0.0, 0.0, -1.0],
+            model: 0,
+        })
+        .collect();
+    let r = [flat.reach()];
+    let a = compose(&g, &z, &shots, &[&flat], &r, Params::Position, false).unwrap();
+    let b = compose(&g, &z, &shots, &[&flat], &r, Params::PositionOwn, false).unwrap();
+    assert_eq!(a.tangents.len(), b.tangents.len());
+    for (ta, tb) in a.tangents.iter().zip(&b.tangents) {
+        for i in 0..g.ny {
+            for j in 0..g.nx {
+                assert_eq!(ta.get(i, j), tb.get(i, j));
+            }
+        }
+    }
+    let sloped = Bump {
+        depth: 0.1,
+        radius: 0.4,
+        kappa: 0.5,
+    };
+    let last = &shots[2..];
+    let a = compose(&g, &z, last, &[&sloped], &r, Params::Position, false).unwrap();
+    let b = compose(&g, &z, last, &[&sloped], &r, Params::PositionOwn, false).unwrap();
+    for (ta, tb) in a.tangents.iter().zip(&b.tangents) {
+        for i in 0..g.ny {
+            for j in 0..g.nx {
+                assert_eq!(ta.get(i, j), tb.get(i, j));
+            }
+        }
+    }
+}
