@@ -30,20 +30,20 @@
 //! crater plus about 64 background points) and then finishes on all points; for exact targets
 //! the finish is one or two passes.
 
+pub mod local;
 pub mod problem;
 pub mod qp;
+pub mod recovery;
 pub mod result;
 pub mod settings;
-pub mod solver;
 pub mod state;
 pub mod status;
 
+pub use local::{damped_step, Observer, Step, NO_PROGRESS_ITER, NO_PROGRESS_REL};
 pub use problem::{Constraints, Problem};
+pub use recovery::{cost_at, plan, plan_observed};
 pub use result::PlanResult;
 pub use settings::{Mode, Settings};
-pub use solver::{
-    cost_at, damped_step, plan, plan_observed, Step, NO_PROGRESS_ITER, NO_PROGRESS_REL,
-};
 pub use status::Status;
 
 use crate::error::Result;
