@@ -181,11 +181,23 @@ def test_predict_matches_the_reference_forward_kinematics(work, tmp_path):
         np.testing.assert_allclose(f["points"], q, atol=1e-12)
         np.testing.assert_allclose(f["depth"], d, atol=1e-12)
         np.testing.assert_allclose(f["s"], s, atol=1e-12)
+        assert str(f["depth_law"]) == "f(s)"
     from cavityplan.oct import read_ply
 
     ply = tmp_path / "pred.ply"
     assert main(argv + ["--out", str(ply)]) == 0
     np.testing.assert_allclose(read_ply(ply), q, atol=1e-12)
+
+
+def test_predict_says_when_the_models_slope_term_is_not_applied(work, tmp_path, capsys):
+    root, _ = work
+    sloped = tmp_path / "sloped.json"
+    DepthModel(**PARAMS, absorption_length_mm=0.05).save(sloped)
+    out = tmp_path / "p.npz"
+    assert main(["predict", str(sloped), "--surface", str(root / "flat.npz"), "--center", "0", "0", "0", "--direction", "0", "0", "-1", "--out", str(out)]) == 0
+    assert "slope term (absorption length 0.0500 mm)" in capsys.readouterr().out
+    with np.load(out) as f:  # the depths are f(s), as the note says
+        np.testing.assert_allclose(f["depth"], depth_ref(PARAMS, f["s"]), atol=1e-12)
 
 
 def test_predict_on_a_reconstructions_fitted_pre_surface(work, tmp_path):

@@ -292,8 +292,14 @@ def _predict(args: argparse.Namespace) -> int:
             np.savez_compressed(
                 tmp, format=np.array(CAVITY_FORMAT), pre_points=pre, points=cav.points, depth=cav.depth, s=cav.s,
                 center_mm=center, incident_vector=direction, model=np.array(str(args.model)), surface=np.array(src["surface"]),
-                surface_kind=np.array(src["kind"]),
+                surface_kind=np.array(src["kind"]), depth_law=np.array("f(s)"),
             )  # fmt: skip
+    l_abs = float(model.params().get("absorption_length_mm", 0.0))
+    if l_abs > 0:
+        print(
+            f"note: {args.model} has a slope term (absorption length {l_abs:.4f} mm); predict and plan use the paper's "
+            "f(s) (the single-shot forward kinematics); 'cavityplan predict-plan' applies the slope term on a height map"
+        )
     print(
         f"predicted cavity: {pre.shape[0]} points, max depth {float(cav.depth.max()):.4f} mm at s = "
         f"{float(cav.s[int(np.argmax(cav.depth))]):.3f} mm; centre {np.round(center, 4).tolist()} mm, incident vector "
