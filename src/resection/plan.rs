@@ -218,6 +218,27 @@ pub struct PlanOutcome {
     pub phase_s: PhaseTimes,
 }
 
+/// A model's depth with its slope term left out: f(s) whatever the incidence. For vertical
+/// shots s does not depend on the surface, and d = f + l ln cos <= f, so the surface composed
+/// with these is a lower bound of the slope-aware prediction: the floor guard.
+struct Flat<'a, M: SurfaceDepth>(&'a M);
+
+impl<M: SurfaceDepth> SurfaceDepth for Flat<'_, M> {
+    fn depth_on_surface(&self, s: f64, _cos_theta: f64) -> (f64, f64, f64) {
+        let (d, g, _) = self.0.depth_on_surface(s, 1.0);
+        (d, g, 0.0)
+    }
+    fn reach(&self) -> f64 {
+        self.0.reach()
+    }
+    fn has_slope(&self) -> bool {
+        false
+    }
+    fn flat_batch(&self, s: &[f64], d: &mut [f64], fp: &mut [f64]) {
+        self.0.flat_batch(s, d, fp)
+    }
+}
+
 /// A planning problem on one grid. `target` and `floor` are on the surface grid (NaN: absent).
 pub struct Problem<'a, M: SurfaceDepth> {
     pub grid: Grid,
@@ -249,6 +270,14 @@ struct Ctx<'a, M: SurfaceDepth> {
     qp: usize,
     /// Seconds spent per phase (see [`PlanOutcome::phase_s`]).
     times: PhaseTimes,
+    /// Floor guard (a floor, a slope term, vertical shots): every composition is also composed
+    /// with the flat depths, and a plan is feasible only if that lower bound keeps the floor too
+    /// (the slope term may not be what lets a cut approach the floor).
+    guard: bool,
+    /// min over the floor nodes of (flat composition - L) of the last composition, and its
+    /// heights (the floor check of the insertion candidates uses them).
+    guard_slack: f64,
+    guard_z: Vec<f64>,
 }
 
 /// Wall time of the planner's phases (s): where a run's time goes.
@@ -363,6 +392,9 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 }
             }
         }
+        if self.guard {
+            min_slack = min_slack.min(self.guard_slack);
+        }
         Eval {
             cost: cost * a,
             feasible: min_slack >= -1e-12,
@@ -382,6 +414,30 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             params,
             hits,
         );
+        if self.guard && c.is_ok() {
+            // The floor guard's flat composition (vertical shots: the cheap batched path).
+            let flat: Vec<Flat<'_, M>> = self.models.iter().map(|m| Flat(*m)).collect();
+            let refs: Vec<&Flat<'_, M>> = flat.iter().collect();
+            let fc = compose(
+                &self.g,
+                self.z,
+                shots,
+                &refs,
+                &self.reach,
+                Params::None,
+                false,
+            )?;
+            let mut m = f64::INFINITY;
+            self.guard_z.clear();
+            for (idx, p) in fc.points.iter().enumerate() {
+                self.guard_z.push(p[2]);
+                let l = self.low[idx];
+                if p[2].is_finite() && l.is_finite() {
+                    m = m.min(p[2] - l);
+                }
+            }
+            self.guard_slack = m;
+        }
         self.times.compose += t0.elapsed().as_secs_f64();
         c
     }
@@ -399,6 +455,13 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         let a = g.dx * g.dy;
         let d = self.s.delta;
         let mut best: Option<(f64, Shot)> = None;
+        // The floor check of a candidate: on the current surface, or under the floor guard on
+        // its flat lower bound (of the same shots: the last composition).
+        let floor_ref: &[f64] = if self.guard && self.guard_z.len() == cur.len() {
+            &self.guard_z
+        } else {
+            cur
+        };
         // Residual and cost term of every node on the current surface (NaN: not counted),
         // computed once for all candidates.
         let base: Vec<(f64, f64)> = cur
@@ -461,7 +524,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     if e0.is_nan() {
                         continue;
                     }
-                    if dd > 0.0 && cur[idx] - dd < self.low[idx] - 1e-12 {
+                    if dd > 0.0 && floor_ref[idx] - dd < self.low[idx] - 1e-12 {
                         return None;
                     }
                     let e1 = e0 - dd;
@@ -1232,6 +1295,11 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         nit: 0,
         qp: 0,
         times: PhaseTimes::default(),
+        guard: has_floor
+            && settings.max_tilt_deg == 0.0
+            && problem.models.iter().any(|m| m.has_slope()),
+        guard_slack: f64::INFINITY,
+        guard_z: Vec::new(),
     };
     let empty = cx.compose(&[], Params::None, false)?;
     let cost_empty = cx.evaluate(&empty).cost;
