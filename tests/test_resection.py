@@ -233,3 +233,29 @@ def test_scan_noise_over_a_target_equal_to_the_surface_is_not_cut():
     noisy = s0.with_z(s0.z + rng.normal(0.0, 0.003, s0.shape))
     p = plan_resection(noisy, s0, [crater_model()])
     assert p.shots == [] and p.status == "nothing_to_remove"
+
+
+def test_floor_guard_holds_the_flat_depth_bound_with_a_slope_term():
+    # With a slope term the cut on a crater's wall is predicted shallower (l ln cos <= 0); a
+    # vertical plan under a floor must keep floor + margin even if the slope term cut nothing
+    # less: predict_shots with the flat model (l = 0) of the same shots stays above it too.
+    # On a plane tilted by 0.5 every vertical shot lands at cos theta = 0.894: the slope-aware
+    # cut is l ln cos = 0.011 mm shallower than f everywhere.
+    flat = crater_model(0.15, 0.9)
+    sloped = flat.with_slope_term(absorption_length_mm=0.1)
+    f0 = _field()
+    X, Y = f0.grid()
+    s0 = f0.with_z(0.1 + 0.5 * X)
+    target = s0.with_z(np.where((np.abs(X) < 0.5) & (np.abs(Y) < 0.4), s0.z - 0.25, np.nan))
+    floor = s0.with_z(np.where(X > 0.0, s0.z - 0.2, np.nan))
+    margin = 0.02
+    p = plan_resection(s0, target, [sloped], floor=floor, floor_margin_mm=margin)
+    assert len(p.shots) > 0 and p.success, p.message
+    has = np.isfinite(floor.z)
+    slack = {}
+    for name, m in (("sloped", sloped), ("flat", flat)):
+        z = predict_shots(s0, p.shots, [m]).z
+        slack[name] = np.min(z[has] - floor.z[has])
+        assert slack[name] >= margin - 1e-9, (name, slack)
+    # The guard is what held the floor: the slope-aware prediction alone keeps more than needed.
+    assert slack["sloped"] > margin + 0.005, slack
