@@ -95,6 +95,92 @@ fn kwarg_items<'py>(
     Ok(out)
 }
 
+/// What `PlanSettings` and `PlanConstraints` share: fields read by name, and from them
+/// `__getattr__`, `__dir__`, `to_dict` and `__repr__` (pyo3 methods cannot be generic, so
+/// each class's are one-line calls of these).
+trait Fields {
+    const CLASS: &'static str;
+    const FIELDS: &'static [&'static str];
+    fn field<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyAny>>>;
+
+    fn getattr<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
+        self.field(py, name)?
+            .ok_or_else(|| pyo3::exceptions::PyAttributeError::new_err(name.to_string()))
+    }
+
+    fn dir() -> Vec<&'static str> {
+        let mut v = Self::FIELDS.to_vec();
+        v.extend(["replace", "to_dict", "_fields"]);
+        v
+    }
+
+    fn dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for f in Self::FIELDS {
+            d.set_item(f, self.field(py, f)?)?;
+        }
+        Ok(d)
+    }
+
+    /// `Class(field=value, ...)`, leaving out the fields that are None.
+    fn show(&self, py: Python<'_>) -> PyResult<String> {
+        let mut parts = Vec::new();
+        for f in Self::FIELDS {
+            if let Some(v) = self.field(py, f)? {
+                if !v.is_none() {
+                    parts.push(format!("{f}={}", repr(&v)));
+                }
+            }
+        }
+        Ok(format!("{}({})", Self::CLASS, parts.join(", ")))
+    }
+}
+
+/// The Python methods of a [`Fields`] class: the constructor and `replace` (keyword fields,
+/// checked by the class's `with`), `_fields`, `__getattr__`, `__dir__`, `to_dict`, `__repr__`.
+macro_rules! field_class_methods {
+    ($ty:ident, $fields:ident, $default:expr, |$me:ident| $base:expr) => {
+        #[pymethods]
+        impl $ty {
+            #[new]
+            #[pyo3(signature = (**kwargs))]
+            fn new(kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+                Self::with(&$default, kwargs)
+            }
+
+            /// A copy with the fields given changed (checked like the constructor).
+            #[pyo3(signature = (**kwargs))]
+            fn replace(&self, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+                let $me = self;
+                Self::with($base, kwargs)
+            }
+
+            /// The field names.
+            #[classattr]
+            fn _fields(py: Python<'_>) -> PyResult<Bound<'_, PyTuple>> {
+                PyTuple::new(py, $fields)
+            }
+
+            fn __getattr__<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
+                self.getattr(py, name)
+            }
+
+            fn __dir__(&self) -> Vec<&'static str> {
+                Self::dir()
+            }
+
+            /// The fields as a dict.
+            fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+                self.dict(py)
+            }
+
+            fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+                self.show(py)
+            }
+        }
+    };
+}
+
 // ----------------------------------------------------------------------------------------
 // PlanSettings
 
@@ -166,8 +252,13 @@ impl PySettings {
         }
         Ok(())
     }
+}
 
-    fn get<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
+impl Fields for PySettings {
+    const CLASS: &'static str = "PlanSettings";
+    const FIELDS: &'static [&'static str] = &SETTINGS_FIELDS;
+
+    fn field<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
         let s = &self.inner;
         Ok(Some(match name {
             "mode" => s.mode.name().into_pyobject(py)?.into_any(),
@@ -185,7 +276,9 @@ impl PySettings {
             _ => return Ok(None),
         }))
     }
+}
 
+impl PySettings {
     fn with(base: &Settings, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
         let mut s = base.clone();
         for (k, v) in kwarg_items(kwargs)? {
@@ -196,56 +289,8 @@ impl PySettings {
     }
 }
 
-#[pymethods]
-impl PySettings {
-    #[new]
-    #[pyo3(signature = (**kwargs))]
-    fn new(kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
-        Self::with(&Settings::default(), kwargs)
-    }
-
-    /// A copy with the fields given changed (validated like the constructor).
-    #[pyo3(signature = (**kwargs))]
-    fn replace(&self, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
-        Self::with(&self.inner, kwargs)
-    }
-
-    /// The field names.
-    #[classattr]
-    fn _fields(py: Python<'_>) -> PyResult<Bound<'_, PyTuple>> {
-        PyTuple::new(py, SETTINGS_FIELDS)
-    }
-
-    fn __getattr__<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
-        self.get(py, name)?
-            .ok_or_else(|| pyo3::exceptions::PyAttributeError::new_err(name.to_string()))
-    }
-
-    fn __dir__(&self) -> Vec<&'static str> {
-        let mut v = SETTINGS_FIELDS.to_vec();
-        v.extend(["replace", "to_dict", "_fields"]);
-        v
-    }
-
-    /// The fields as a dict.
-    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let d = PyDict::new(py);
-        for f in SETTINGS_FIELDS {
-            d.set_item(f, self.get(py, f)?)?;
-        }
-        Ok(d)
-    }
-
-    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
-        let mut parts = Vec::new();
-        for f in SETTINGS_FIELDS {
-            if let Some(v) = self.get(py, f)? {
-                parts.push(format!("{f}={}", repr(&v)));
-            }
-        }
-        Ok(format!("PlanSettings({})", parts.join(", ")))
-    }
-}
+field_class_methods!(PySettings, SETTINGS_FIELDS, Settings::default(), |me| &me
+    .inner);
 
 // ----------------------------------------------------------------------------------------
 // PlanConstraints
@@ -386,8 +431,13 @@ fn rows_pair(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<Option<Rows>> {
         }
     };
     let flat: Vec<f64> = av.iter().copied().collect();
-    let mut out = Vec::with_capacity(k);
-    for (i, (r, bi)) in flat.chunks_exact(6).zip(bs).enumerate() {
+    finite_rows(arg, &flat, bs).map(Some)
+}
+
+/// (A_i, b_i) pairs from A's row-major entries and b, each finite, naming `arg` and the row.
+fn finite_rows(arg: &str, a: &[f64], b: impl IntoIterator<Item = f64>) -> PyResult<Rows> {
+    let mut out = Vec::with_capacity(a.len() / 6);
+    for (i, (r, bi)) in a.chunks_exact(6).zip(b).enumerate() {
         let row = [r[0], r[1], r[2], r[3], r[4], r[5]];
         if row.iter().any(|x| !x.is_finite()) || !bi.is_finite() {
             return Err(PyValueError::new_err(format!(
@@ -396,7 +446,7 @@ fn rows_pair(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<Option<Rows>> {
         }
         out.push((row, bi));
     }
-    Ok(Some(out))
+    Ok(out)
 }
 
 fn center_z(obj: &Bound<'_, PyAny>) -> PyResult<CenterZ> {
@@ -475,8 +525,13 @@ impl PyConstraints {
         let ineq: &[([f64; 6], f64)] = self.ineq.as_deref().unwrap_or(&[]);
         Constraints::new(lo, hi, &eq, ineq)
     }
+}
 
-    fn get<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
+impl Fields for PyConstraints {
+    const CLASS: &'static str = "PlanConstraints";
+    const FIELDS: &'static [&'static str] = &CONSTRAINT_FIELDS;
+
+    fn field<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
         let none = || py.None().into_bound(py);
         let bounds = |b: &Bounds3| -> PyResult<Bound<'py, PyAny>> {
             Ok(match b {
@@ -515,58 +570,12 @@ impl PyConstraints {
     }
 }
 
-#[pymethods]
-impl PyConstraints {
-    #[new]
-    #[pyo3(signature = (**kwargs))]
-    fn new(kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
-        Self::with(&PyConstraints::default(), kwargs)
-    }
-
-    /// A copy with the fields given changed (checked like the constructor).
-    #[pyo3(signature = (**kwargs))]
-    fn replace(&self, kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
-        Self::with(self, kwargs)
-    }
-
-    /// The field names.
-    #[classattr]
-    fn _fields(py: Python<'_>) -> PyResult<Bound<'_, PyTuple>> {
-        PyTuple::new(py, CONSTRAINT_FIELDS)
-    }
-
-    fn __getattr__<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
-        self.get(py, name)?
-            .ok_or_else(|| pyo3::exceptions::PyAttributeError::new_err(name.to_string()))
-    }
-
-    fn __dir__(&self) -> Vec<&'static str> {
-        let mut v = CONSTRAINT_FIELDS.to_vec();
-        v.extend(["replace", "to_dict", "_fields"]);
-        v
-    }
-
-    /// The fields as a dict.
-    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let d = PyDict::new(py);
-        for f in CONSTRAINT_FIELDS {
-            d.set_item(f, self.get(py, f)?)?;
-        }
-        Ok(d)
-    }
-
-    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
-        let mut parts = Vec::new();
-        for f in CONSTRAINT_FIELDS {
-            if let Some(v) = self.get(py, f)? {
-                if !v.is_none() {
-                    parts.push(format!("{f}={}", repr(&v)));
-                }
-            }
-        }
-        Ok(format!("PlanConstraints({})", parts.join(", ")))
-    }
-}
+field_class_methods!(
+    PyConstraints,
+    CONSTRAINT_FIELDS,
+    PyConstraints::default(),
+    |me| me
+);
 
 // ----------------------------------------------------------------------------------------
 // PlanResult
@@ -628,6 +637,29 @@ pub struct PyPlanResult {
     r: PlanResult,
     x: Py<PyArray1<f64>>,
     iterates: Option<Py<PyArray2<f64>>>,
+    // The scalar fields, copied from `r` so that pyo3 makes their getters.
+    #[pyo3(get)]
+    success: bool,
+    #[pyo3(get)]
+    message: String,
+    #[pyo3(get)]
+    nit: usize,
+    #[pyo3(get)]
+    nfev: f64,
+    #[pyo3(get)]
+    cost: f64,
+    #[pyo3(get)]
+    grad_norm: f64,
+    #[pyo3(get)]
+    constraint_violation: f64,
+    #[pyo3(get)]
+    flat_cost: f64,
+    #[pyo3(get)]
+    restarts: usize,
+    #[pyo3(get)]
+    qp_solves: usize,
+    #[pyo3(get)]
+    time_s: f64,
 }
 
 impl PyPlanResult {
@@ -642,7 +674,22 @@ impl PyPlanResult {
                 Some(a.into_pyarray(py).unbind())
             }
         };
-        Ok(PyPlanResult { r, x, iterates })
+        Ok(PyPlanResult {
+            success: r.success,
+            message: r.message.clone(),
+            nit: r.nit,
+            nfev: r.nfev,
+            cost: r.cost,
+            grad_norm: r.grad_norm,
+            constraint_violation: r.constraint_violation,
+            flat_cost: r.flat_cost,
+            restarts: r.restarts,
+            qp_solves: r.qp_solves,
+            time_s: r.time_s,
+            r,
+            x,
+            iterates,
+        })
     }
 
     fn key_list(&self) -> Vec<&'static str> {
@@ -708,50 +755,6 @@ impl PyPlanResult {
     #[getter]
     fn status_code(&self) -> i32 {
         self.r.status.code()
-    }
-    #[getter]
-    fn success(&self) -> bool {
-        self.r.success
-    }
-    #[getter]
-    fn message(&self) -> &str {
-        &self.r.message
-    }
-    #[getter]
-    fn nit(&self) -> usize {
-        self.r.nit
-    }
-    #[getter]
-    fn nfev(&self) -> f64 {
-        self.r.nfev
-    }
-    #[getter]
-    fn cost(&self) -> f64 {
-        self.r.cost
-    }
-    #[getter]
-    fn grad_norm(&self) -> f64 {
-        self.r.grad_norm
-    }
-    #[getter]
-    fn constraint_violation(&self) -> f64 {
-        self.r.constraint_violation
-    }
-    #[getter]
-    fn flat_cost(&self) -> f64 {
-        self.r.flat_cost
-    }
-    #[getter]
-    fn restarts(&self) -> usize {
-        self.r.restarts
-    }
-    #[getter]
-    fn qp_solves(&self) -> usize {
-        self.r.qp_solves
-    }
-    #[getter]
-    fn time_s(&self) -> f64 {
-        self.r.time_s
     }
     /// Every accepted point of every run (n, 6); only with trace=True (else AttributeError).
     #[getter]
@@ -1048,7 +1051,7 @@ fn explicit_rows(
     arg: &str,
     a: &PyReadonlyArrayDyn<'_, f64>,
     b: &PyReadonlyArrayDyn<'_, f64>,
-) -> PyResult<Vec<([f64; 6], f64)>> {
+) -> PyResult<Rows> {
     let (av, bv) = (a.as_array(), b.as_array());
     let k = match av.shape() {
         [k, 6] => *k,
@@ -1065,17 +1068,7 @@ fn explicit_rows(
         )));
     }
     let flat: Vec<f64> = av.iter().copied().collect();
-    let mut out = Vec::with_capacity(k);
-    for (i, (r, bi)) in flat.chunks_exact(6).zip(bv.iter().copied()).enumerate() {
-        let row = [r[0], r[1], r[2], r[3], r[4], r[5]];
-        if row.iter().any(|x| !x.is_finite()) || !bi.is_finite() {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: row {i} holds a non-finite value"
-            )));
-        }
-        out.push((row, bi));
-    }
-    Ok(out)
+    finite_rows(arg, &flat, bv.iter().copied())
 }
 
 /// A (6,) bound vector: NaN rejected, +-inf allowed.
