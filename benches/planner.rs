@@ -1,8 +1,8 @@
 //! Criterion benches of the planner: one solve of a Table II case, and the 225 cases of the
 //! paper protocol batched over all cores (throughput in solves per second).
+use cavityplan::fixtures::{paper_box, paper_cases, slp_medium_deep};
 use cavityplan::kinematics::{forward, Config};
 use cavityplan::planner::{self, Constraints, Job, Problem, Settings};
-use cavityplan::DepthNet;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -19,62 +19,13 @@ fn surface(rng: &mut ChaCha8Rng) -> Vec<[f64; 3]> {
         .collect()
 }
 
-/// slp_medium_deep: half-depth radius 0.5 mm, 0.6 mm deep.
-fn net() -> DepthNet {
-    let (w1, b1) = (6.0f64, 2.0f64);
-    let alpha = 2.0 / (1.0 - (b1 - w1).tanh());
-    DepthNet::new(
-        vec![w1],
-        vec![b1],
-        vec![-alpha],
-        alpha - 1.0,
-        [0.0, 1.5],
-        [0.0, 0.6],
-    )
-    .expect("valid net")
-}
-
-fn rot(tx: f64, ty: f64) -> [f64; 3] {
-    // R_x(tx) R_y(ty) (0, 0, -1)
-    let (a, b) = (tx.to_radians(), ty.to_radians());
-    [-b.sin(), a.sin() * b.cos(), -a.cos() * b.cos()]
-}
-
-#[allow(clippy::type_complexity)]
-fn cases(rng: &mut ChaCha8Rng) -> Vec<([f64; 6], [f64; 6])> {
-    let ang = [-30.0, -15.0, 0.0, 15.0, 30.0];
-    let off = [-15.0, 0.0, 15.0];
-    let mut out = vec![];
-    for &tx in &ang {
-        for &ty in &ang {
-            let g = rot(tx, ty);
-            for &dx in &off {
-                for &dy in &off {
-                    let v = rot(tx + dx, ty + dy);
-                    let sx = rng.random_range(-0.5..0.5);
-                    let sy = rng.random_range(-0.5..0.5);
-                    out.push((
-                        [0.0, 0.0, 0.0, g[0], g[1], g[2]],
-                        [sx, sy, 0.0, v[0], v[1], v[2]],
-                    ));
-                }
-            }
-        }
-    }
-    out
-}
-
 fn bench(c: &mut Criterion) {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let pts = surface(&mut rng);
-    let n = net();
-    let cons = Constraints::paper(
-        [-2.0, -2.0, f64::NEG_INFINITY, -1.0, -1.0, -1.0],
-        [2.0, 2.0, f64::INFINITY, 1.0, 1.0, 1.0],
-        0.0,
-    )
-    .expect("constraints");
-    let cs = cases(&mut rng);
+    let n = slp_medium_deep().expect("valid net");
+    let (lo, hi) = paper_box();
+    let cons = Constraints::paper(lo, hi, 0.0).expect("constraints");
+    let cs = paper_cases(|| (rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5)));
     let targets: Vec<Vec<[f64; 3]>> = cs
         .iter()
         .map(|(g, _)| {

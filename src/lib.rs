@@ -25,6 +25,8 @@
 
 pub mod depth;
 pub mod error;
+#[doc(hidden)]
+pub mod fixtures;
 pub mod kinematics;
 pub mod planner;
 pub mod resection;

@@ -70,36 +70,15 @@ mod tests {
     use crate::kinematics::{forward, Config};
 
     fn surface() -> Vec<[f64; 3]> {
-        (0..660)
-            .map(|k| {
-                let r = 1.5 * ((k as f64 + 0.5) / 660.0).sqrt();
-                let a = k as f64 * 2.399_963_229_728_653;
-                [r * a.cos(), r * a.sin(), 0.0]
-            })
-            .collect()
+        crate::fixtures::spiral_disk(660, 1.5)
     }
 
     fn net() -> DepthNet {
-        // slp_medium_deep of the Python reference models
-        let (w1, b1) = (6.0f64, 2.0f64);
-        let t0 = (b1 - w1).tanh();
-        let alpha = 2.0 / (1.0 - t0);
-        DepthNet::new(
-            vec![w1],
-            vec![b1],
-            vec![-alpha],
-            alpha - 1.0,
-            [0.0, 1.5],
-            [0.0, 0.6],
-        )
-        .unwrap()
+        crate::fixtures::slp_medium_deep().unwrap()
     }
 
     fn bounds() -> ([f64; 6], [f64; 6]) {
-        (
-            [-2.0, -2.0, f64::NEG_INFINITY, -1.0, -1.0, -1.0],
-            [2.0, 2.0, f64::INFINITY, 1.0, 1.0, 1.0],
-        )
+        crate::fixtures::paper_box()
     }
 
     #[test]
