@@ -16,15 +16,7 @@ fn surface(m: usize) -> Vec<[f64; 3]> {
 }
 
 fn net() -> DepthNet {
-    DepthNet::new(
-        vec![-2.5],
-        vec![0.3],
-        vec![1.1],
-        0.05,
-        [0.0, 1.5],
-        [0.0, 0.8],
-    )
-    .expect("valid net")
+    cavityplan::fixtures::bench_net().expect("valid net")
 }
 
 fn bench(c: &mut Criterion) {

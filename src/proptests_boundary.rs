@@ -27,15 +27,7 @@ fn cfg(cases: u32) -> PtConfig {
 }
 
 fn net() -> DepthNet {
-    DepthNet::new(
-        vec![-2.5],
-        vec![0.3],
-        vec![1.1],
-        0.05,
-        [0.0, 1.5],
-        [0.0, 0.8],
-    )
-    .expect("the bench's model is valid")
+    crate::fixtures::bench_net().expect("the bench's model is valid")
 }
 
 fn patch() -> Vec<[f64; 3]> {
