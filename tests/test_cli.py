@@ -16,7 +16,7 @@ from cavityplan import DepthModel, HeightMap
 from cavityplan.cli import main
 from cavityplan.dataset import CavityDataset
 
-# d = f(s): 0.49 mm on the axis, ~0 at s = 1 mm (as tests/test_dataset.py).
+# d = f(s): 0.49 mm on the axis, ~0 at s = 1 mm (as tests/dataset/test_dataset.py).
 PARAMS = dict(w1=[3.0], b1=[1.0], w2=[-1.0], b2=0.0, s_range=[0.0, 1.0], d_range=[0.0, 0.5])
 MODEL = DepthModel(**PARAMS)
 STEP = 0.04

@@ -425,7 +425,7 @@ METRIC_FIELDS = tuple(f.name for f in fields(VolumeMetrics))
 def _metrics(d: dict) -> VolumeMetrics:
     """The core's dict as a VolumeMetrics without the frozen dataclass's ``__init__`` (one
     ``object.__setattr__`` per field, ~3 us of a ~15 us call): the dict becomes the instance's
-    ``__dict__``. ``tests/test_volume.py`` checks that its keys are exactly the fields."""
+    ``__dict__``. ``tests/volume/test_volume.py`` checks that its keys are exactly the fields."""
     m = object.__new__(VolumeMetrics)
     object.__setattr__(m, "__dict__", d)
     return m

@@ -7,7 +7,7 @@ message starts with the argument or the file), never another exception, a NaN or
 
 Deterministic: every property runs ``derandomize=True`` with a fixed ``max_examples``
 (stated per test; at most 2 210 generated cases in all), no deadline. Time on the reference machine:
-see docs/hardening.md (``python -m pytest -q tests/test_properties.py --durations=0``).
+see docs/hardening.md (``python -m pytest -q tests/package/test_properties.py --durations=0``).
 """
 
 import contextlib

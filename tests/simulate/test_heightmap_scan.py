@@ -33,7 +33,7 @@ def test_a_multi_shot_surface_reconstructs_within_the_single_shot_error(fired, t
     err = np.abs(rec.height_map - zt) * 1000.0
     gy, gx = np.gradient(zt, rec.y, rec.x)
     gentle = ok & (np.degrees(np.arctan(np.hypot(gx, gy))) < 20.0)
-    # The single-shot bounds of tests/test_oct_simulated.py (robust detector, quick scans:
+    # The single-shot bounds of tests/oct/test_oct_simulated.py (robust detector, quick scans:
     # median < 3 um, p95 < 4.5 um on slopes under 20 deg, coverage > 0.98).
     # Measured here: median 2.1 um, gentle p95 2.7 um, coverage 0.998.
     assert np.median(err[ok]) < 3.0

@@ -18,7 +18,7 @@ import pytest
 
 from cavityplan.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 START, END = "<!-- quickstart:own-data -->", "<!-- /quickstart:own-data -->"
 
 
