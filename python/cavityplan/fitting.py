@@ -317,7 +317,12 @@ def fit_network(
         Share of the tuples held out for early stopping, in [0, 0.5); 0 trains
         without validation (to convergence).
     max_fail, epochs : int
-        Early-stopping patience and epoch cap (override ``settings``).
+        Early-stopping patience and epoch cap (override ``settings``). ``epochs`` caps each
+        Levenberg-Marquardt run (MATLAB's ``trainParam.epochs``): a fit makes ``restarts``
+        runs, again per robust round (at most ``max_rounds``) and for the slope refit, so it
+        runs at most ``epochs * restarts`` epochs per fit of f; ``fit_info_["epochs_total"]``
+        counts them, and each run's ``stop_reason`` (``fit_info_["restarts"]``) says which
+        limit or test ended it.
     groups : array_like, shape (N,), optional
         Cavity index of each tuple; when given at least two distinct cavities are required.
     settings : LMSettings, optional
@@ -700,6 +705,7 @@ def _fit_once(s, d, *, hidden, seed, restarts, val_fraction, max_fail, epochs, s
         "chosen_restart": int(r_best),
         "best_epoch": int(res.best_epoch),
         "epochs": int(res.epochs),
+        "epochs_total": int(sum(run["epochs"] for run in runs)),
         "stop_reason": res.stop_reason,
         "train_mse_mm2": [v * scale for v in res.train_mse],
         "val_mse_mm2": [v * scale for v in res.val_mse],

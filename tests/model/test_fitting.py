@@ -170,6 +170,17 @@ def test_early_stopping_triggers_with_patience(rng):
     assert info["epochs"] == info["best_epoch"] + 2
 
 
+def test_epoch_cap_holds_for_every_run_and_the_total_is_counted(rng):
+    # A limit is a promise: epochs caps each restart's run, the total is at most epochs x restarts,
+    # and each run says that the cap is what ended it.
+    s, d = _noisy(rng, 400)
+    m = DepthModel.fit(s, d, 3, seed=0, restarts=3, epochs=4, max_fail=100)
+    info = m.fit_info_
+    assert all(run["epochs"] <= 4 for run in info["restarts"])
+    assert info["epochs_total"] == sum(run["epochs"] for run in info["restarts"]) <= 4 * 3
+    assert {run["stop_reason"] for run in info["restarts"]} == {"max epochs"}
+
+
 def test_fit_is_deterministic_given_the_seed(rng):
     s, d = _noisy(rng, 400)
     a = DepthModel.fit(s, d, 3, seed=5)
