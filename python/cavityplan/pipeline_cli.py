@@ -508,7 +508,7 @@ def add_parsers(sub) -> None:
     pl.add_argument("--x0", type=FINITE_MM, nargs=6, metavar=("PX", "PY", "PZ", "VX", "VY", "VZ"), default=None, help="start (default: a vertical beam at the deepest target point)")
     pl.add_argument("--free-z", action="store_true", help="leave p_c,z free (default: fixed at the start's, the paper's constraint)")
     pl.add_argument("--mode", choices=["free", "unit"], default="free", help="free: v_c a free 3-vector (the paper); unit: |v_c| = 1")
-    pl.add_argument("--max-iter", type=number(int, min=1, max=10**6, what="an iteration limit"), default=100, help="iteration limit per local run (default 100)")
+    pl.add_argument("--max-iter", type=number(int, min=1, max=10**6, what="an iteration limit"), default=100, help="iteration limit of the whole plan, every local run and restart together (default 100)")
     pl.add_argument("--tol", type=number(float, min=0.0, min_open=True, max=1.0, what="a tolerance"), default=1e-10, help="step tolerance (default 1e-10)")
     _configuration(pl)
     pl.set_defaults(func=_plan)
