@@ -52,6 +52,29 @@ impl Profile {
         }
     }
 
+    /// f(r) and df/dr (one-sided outside a closed-form profile's rim: 0).
+    #[inline]
+    pub fn value_and_derivative(&self, r: f64) -> (f64, f64) {
+        match self {
+            Profile::Net(n) => n.value_and_derivative(r),
+            Profile::Cone { depth, radius } => {
+                if r < *radius {
+                    (depth * (1.0 - r / radius), -depth / radius)
+                } else {
+                    (0.0, 0.0)
+                }
+            }
+            Profile::Paraboloid { depth, radius } => {
+                if r < *radius {
+                    let t = r / radius;
+                    (depth * (1.0 - t * t), -2.0 * depth * t / radius)
+                } else {
+                    (0.0, 0.0)
+                }
+            }
+        }
+    }
+
     /// Radii in (0, r_max) where f or max(f, 0) is not smooth: a closed-form profile's rim, a
     /// network's zero crossings (found by sampling 256 radii and refining; a crossing pair
     /// closer than the sampling is left to the adaptive quadrature).
@@ -165,6 +188,21 @@ impl RadialField {
         let du = u - self.offset[0];
         let dw = w - self.offset[1];
         self.scale * self.profile.value((du * du + dw * dw).sqrt())
+    }
+
+    /// D at (u, w) and its derivative along the unit direction `e`.
+    #[inline]
+    pub fn value_and_slope(&self, u: f64, w: f64, e: [f64; 2]) -> (f64, f64) {
+        let du = u - self.offset[0];
+        let dw = w - self.offset[1];
+        let rho = (du * du + dw * dw).sqrt();
+        let (v, dv) = self.profile.value_and_derivative(rho);
+        let dr = if rho > 0.0 {
+            (du * e[0] + dw * e[1]) / rho
+        } else {
+            1.0
+        };
+        (self.scale * v, self.scale * dv * dr)
     }
 }
 

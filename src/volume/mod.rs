@@ -33,6 +33,7 @@
 
 pub mod field;
 pub mod plane;
+mod polar;
 pub mod quad;
 
 pub use field::{rasterize, DepthField, GridField, Profile, RadialField};
@@ -176,9 +177,10 @@ pub fn integrate(
             radial(p, t, roi_radius, settings.tol, &mut budget)
         }
         (DepthField::Radial(p), DepthField::Radial(t))
-            if !forced && polar_centre(p, t, roi_radius).is_some() =>
+            if !forced && polar::polar_centre(p, t, roi_radius).is_some() =>
         {
-            polar(pred, truth, p, t, roi_radius, settings.tol, &mut budget)
+            polar::polar(pred, truth, p, t, roi_radius, settings.tol, &mut budget)
+                .unwrap_or_else(|| cartesian(pred, truth, roi_radius, settings.tol, &mut budget))
         }
         _ => cartesian(pred, truth, roi_radius, settings.tol, &mut budget),
     };
@@ -286,14 +288,19 @@ fn radial(p: &RadialField, t: &RadialField, roi: f64, tol: f64, budget: &mut Bud
     }
 }
 
-fn sort_dedup(v: &mut Vec<f64>, gap: f64) {
+pub(crate) fn sort_dedup(v: &mut Vec<f64>, gap: f64) {
     v.sort_by(|a, b| a.total_cmp(b));
     v.dedup_by(|b, a| (*b - *a).abs() <= gap);
 }
 
 /// An equal-area sample of max(D_pred+, D_truth+) times the ROI area: a volume scale
 /// between about max(V_pred, V_truth) and their sum, used to set the inner tolerance.
-fn pilot_scale(pred: &DepthField, truth: &DepthField, roi: f64, budget: &mut Budget) -> f64 {
+pub(crate) fn pilot_scale(
+    pred: &DepthField,
+    truth: &DepthField,
+    roi: f64,
+    budget: &mut Budget,
+) -> f64 {
     let (nr, na) = (16, 32);
     // The smallest max_nodes (1000) always covers the pilot.
     let _ = budget.take(nr * na);
@@ -380,235 +387,6 @@ fn cartesian(
         converged: res.converged,
         method: Method::Cartesian,
         complete: res.complete,
-    }
-}
-
-/// Whether the polar method applies: one of the two centres lies well inside the ROI.
-fn polar_centre(p: &RadialField, t: &RadialField, roi: f64) -> Option<[f64; 2]> {
-    let (np, nt) = (
-        p.offset[0].hypot(p.offset[1]),
-        t.offset[0].hypot(t.offset[1]),
-    );
-    let (c, n) = if np <= nt {
-        (p.offset, np)
-    } else {
-        (t.offset, nt)
-    };
-    (n < 0.999 * roi).then_some(c)
-}
-
-/// Ray from the origin along unit `e` against the circle |x - d| = k: the r where it enters
-/// and leaves (none when it misses).
-fn ray_circle(d: [f64; 2], e: [f64; 2], k: f64) -> Option<(f64, f64)> {
-    let de = d[0] * e[0] + d[1] * e[1];
-    let disc = de * de - (d[0] * d[0] + d[1] * d[1]) + k * k;
-    if disc <= 0.0 {
-        return None;
-    }
-    let s = disc.sqrt();
-    Some((de - s, de + s))
-}
-
-/// One polar part: int over phi of int_0^{rmax(phi)} q(c + r e) r dr about centre `c`, where
-/// rmax is the exit from the ROI disk or, with `cut`, from the half-plane on c's side of the
-/// bisector between c and the other centre `o`.
-#[allow(clippy::too_many_arguments)]
-fn polar_part(
-    pred: &DepthField,
-    truth: &DepthField,
-    c: [f64; 2],
-    kc: &[f64],
-    o: [f64; 2],
-    kb: &[f64],
-    cut: bool,
-    roi: f64,
-    tol_rel: f64,
-    eps_abs: f64,
-    eps_line: f64,
-    budget: &mut Budget,
-) -> (quad::LineResult, usize) {
-    let nc = c[0].hypot(c[1]);
-    let d = [o[0] - c[0], o[1] - c[1]];
-    let nd = d[0].hypot(d[1]);
-    let phi0 = if nd > 0.0 { d[1].atan2(d[0]) } else { 0.0 };
-    let wrap = |phi: f64| {
-        let mut x = phi;
-        while x < phi0 - PI {
-            x += 2.0 * PI;
-        }
-        while x > phi0 + PI {
-            x -= 2.0 * PI;
-        }
-        x
-    };
-    let mut phib = vec![phi0 - PI, phi0 + PI];
-    if nd > 1e-12 * roi {
-        phib.push(phi0);
-        for &k in kb {
-            if k < nd {
-                let a = (k / nd).asin();
-                phib.push(phi0 + a);
-                phib.push(phi0 - a);
-            }
-        }
-        if cut {
-            // Where the bisector meets the ROI circle: rmax switches from the one to the other.
-            let dh = [d[0] / nd, d[1] / nd];
-            let th = [-dh[1], dh[0]];
-            let m = [0.5 * (c[0] + o[0]), 0.5 * (c[1] + o[1])];
-            let mt = m[0] * th[0] + m[1] * th[1];
-            let disc = mt * mt - (m[0] * m[0] + m[1] * m[1]) + roi * roi;
-            if disc > 0.0 {
-                for sgn in [-1.0, 1.0] {
-                    let sv = -mt + sgn * disc.sqrt();
-                    let x = [m[0] + sv * th[0] - c[0], m[1] + sv * th[1] - c[1]];
-                    phib.push(wrap(x[1].atan2(x[0])));
-                }
-            }
-        }
-    }
-    sort_dedup(&mut phib, 1e-14);
-    let mut rb: Vec<f64> = Vec::new();
-    let mut g = |phi: f64, budget: &mut Budget| -> Option<(Q, Q, usize)> {
-        let e = [phi.cos(), phi.sin()];
-        let ce = c[0] * e[0] + c[1] * e[1];
-        let mut rmax = -ce + (ce * ce - nc * nc + roi * roi).max(0.0).sqrt();
-        if cut && nd > 0.0 {
-            let ed = (e[0] * d[0] + e[1] * d[1]) / nd;
-            if ed > 0.0 {
-                rmax = rmax.min(0.5 * nd / ed);
-            }
-        }
-        rb.clear();
-        rb.push(0.0);
-        rb.push(rmax);
-        rb.extend(kc.iter().copied().filter(|&k| k < rmax));
-        let mut hits = 0usize;
-        for &k in kb {
-            if let Some((r0, r1)) = ray_circle(d, e, k) {
-                for r in [r0, r1] {
-                    if r > 0.0 && r < rmax {
-                        rb.push(r);
-                        hits += 1;
-                    }
-                }
-            }
-        }
-        let near = d[0] * e[0] + d[1] * e[1];
-        if near > 0.0 && near < rmax {
-            rb.push(near);
-        }
-        sort_dedup(&mut rb, 1e-14 * roi);
-        let mut f = |r: f64| {
-            let (u, w) = (c[0] + r * e[0], c[1] + r * e[1]);
-            (pred.value(u, w), truth.value(u, w))
-        };
-        // One ray may refine with at most 1/256 of the limit (its first pass may take more).
-        budget.soft = budget.used.saturating_add(budget.max / 256);
-        let res = quad::line(&mut f, &|r| r, &rb, eps_line, 0.0, 1e-13 * roi, budget);
-        budget.soft = usize::MAX;
-        if !res.complete {
-            return None;
-        }
-        Some((res.value, res.err, res.roots + hits))
-    };
-    quad::outer(&mut g, &phib, tol_rel, eps_abs, 1e-13, true, budget)
-}
-
-/// A polar part: centre field and its kinks, the other field and its kinks, cut or not.
-type Part<'a> = (&'a RadialField, &'a [f64], &'a RadialField, &'a [f64], bool);
-
-/// Both fields radial, at least one centre inside the ROI ([`Method::Polar`]). When both
-/// centres are inside and apart, the disk is cut along their bisector and each half is
-/// integrated in polar coordinates about its own centre, so that neither field's tip (where
-/// |x - o| is not smooth) lies off a polar centre; otherwise one polar integral about the
-/// centre inside. On each ray the centre field's kink radii, the other field's kink circles
-/// and its nearest point are breakpoints and the crossings are found by the line's sign scan;
-/// in the angle, the ray towards the other centre, the rays tangent to its circles and the
-/// rays through the ends of the cut are breakpoints, and tangencies of the crossing curves are
-/// located by the outer driver's signature test.
-fn polar(
-    pred: &DepthField,
-    truth: &DepthField,
-    p: &RadialField,
-    t: &RadialField,
-    roi: f64,
-    tol: f64,
-    budget: &mut Budget,
-) -> Integrals {
-    if polar_centre(p, t, roi).is_none() {
-        return cartesian(pred, truth, roi, tol, budget);
-    }
-    let inside = |f: &RadialField| f.offset[0].hypot(f.offset[1]) < 0.999 * roi;
-    let d = [t.offset[0] - p.offset[0], t.offset[1] - p.offset[1]];
-    let nd = d[0].hypot(d[1]);
-    let scale = pilot_scale(pred, truth, roi, budget).max(1e-12 * PI * roi * roi);
-    let kinks = |f: &RadialField| f.profile.kinks(roi + f.offset[0].hypot(f.offset[1]) + nd);
-    let (kp, kt) = (kinks(p), kinks(t));
-    let parts: Vec<Part> = if inside(p) && inside(t) && nd > 1e-9 * roi {
-        vec![(p, &kp, t, &kt, true), (t, &kt, p, &kp, true)]
-    } else {
-        let (cf, kc, of, ko) = if inside(p) && (!inside(t) || nd <= 1e-9 * roi) {
-            (p, &kp, t, &kt)
-        } else {
-            (t, &kt, p, &kp)
-        };
-        vec![(cf, kc.as_slice(), of, ko.as_slice(), false)]
-    };
-    let n = parts.len() as f64;
-    // Each part meets tol / n of the volume scale (the pilot's, or its own when larger).
-    let eps_line = 0.05 * tol * scale / (2.0 * PI * n);
-    let mut value = ZERO;
-    let mut err = ZERO;
-    let (mut pieces, mut lines, mut converged, mut complete) = (0, 0, true, true);
-    for (cf, kc, of, kb, cut) in parts {
-        let mut kc = kc.to_vec();
-        if nd <= 1e-12 * roi {
-            // A common centre: the fields cross on circles, found once in r.
-            kc.extend(field::crossing_radii(
-                cf,
-                of,
-                roi + cf.offset[0].hypot(cf.offset[1]),
-            ));
-        }
-        let (res, l) = polar_part(
-            pred,
-            truth,
-            cf.offset,
-            &kc,
-            of.offset,
-            kb,
-            cut,
-            roi,
-            tol / n,
-            0.45 * tol * scale / n, // scale <= V_pred + V_truth <= 2 max: the sum stays below tol max
-            eps_line,
-            budget,
-        );
-        for i in 0..5 {
-            value[i] += res.value[i];
-            err[i] += res.err[i];
-        }
-        pieces += res.pieces;
-        lines += l;
-        converged &= res.converged;
-        complete &= res.complete;
-        if !complete {
-            break;
-        }
-    }
-    // The parts' targets used the pilot's scale: check the whole against the actual volumes.
-    let target = tol * value[0].max(value[1]);
-    converged &= err.iter().all(|e| *e <= target);
-    Integrals {
-        value,
-        err,
-        nodes: budget.used,
-        pieces,
-        lines,
-        converged,
-        method: Method::Polar,
-        complete,
     }
 }
 

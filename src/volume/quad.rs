@@ -249,6 +249,9 @@ pub struct LineResult {
     pub converged: bool,
     /// Sign-change roots split at (the line's crossing structure; see [`outer`]).
     pub roots: usize,
+    /// The first few of those roots where D_pred - D_truth changes sign (unordered).
+    pub gap_roots: [f64; 4],
+    pub n_gap: usize,
     /// Every piece between the breaks was evaluated at least once (false: the budget ran out,
     /// or a field gave NaN, during the first pass: `value` covers part of the range only).
     pub complete: bool,
@@ -280,37 +283,50 @@ fn comp(c: usize, dp: f64, dt: f64) -> f64 {
 
 /// First sign change of D_pred, D_truth or D_pred - D_truth along the ordered samples.
 fn scan(xs: &[f64], vals: &[(f64, f64)]) -> Scan {
-    for c in 0..3 {
-        let mut last: Option<(f64, f64)> = None;
-        for i in 0..xs.len() {
-            let v = comp(c, vals[i].0, vals[i].1);
-            if v == 0.0 {
-                continue;
-            }
-            if let Some((xl, vl)) = last {
-                if (vl < 0.0) != (v < 0.0) {
-                    return Scan::Bracket {
-                        comp: c,
-                        x0: xl,
-                        f0: vl,
-                        x1: xs[i],
-                        f1: v,
-                    };
-                }
-            }
-            last = Some((xs[i], v));
+    let n = xs.len();
+    let mut g = [[0.0f64; 17]; 3];
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for i in 0..n {
+        let (a, b) = vals[i];
+        let v = [a, b, a - b];
+        for c in 0..3 {
+            g[c][i] = v[c];
+            lo[c] = lo[c].min(v[c]);
+            hi[c] = hi[c].max(v[c]);
         }
     }
     for c in 0..3 {
-        let g = |i: usize| comp(c, vals[i].0, vals[i].1);
-        let scale = (0..xs.len()).fold(0.0_f64, |m, i| m.max(g(i).abs()));
-        for i in 1..xs.len() - 1 {
-            let (g0, g1, g2) = (g(i - 1), g(i), g(i + 1));
-            if g0 == 0.0 || g1 == 0.0 || g2 == 0.0 {
-                continue;
+        // Both signs present: find the first change (zeros skipped).
+        if lo[c] < 0.0 && hi[c] > 0.0 {
+            let mut last: Option<(f64, f64)> = None;
+            for i in 0..n {
+                let v = g[c][i];
+                if v == 0.0 {
+                    continue;
+                }
+                if let Some((xl, vl)) = last {
+                    if (vl < 0.0) != (v < 0.0) {
+                        return Scan::Bracket {
+                            comp: c,
+                            x0: xl,
+                            f0: vl,
+                            x1: xs[i],
+                            f1: v,
+                        };
+                    }
+                }
+                last = Some((xs[i], v));
             }
+        }
+    }
+    for c in 0..3 {
+        let gc = &g[c][..n];
+        let scale = hi[c].abs().max(lo[c].abs());
+        for i in 1..n - 1 {
+            let (g0, g1, g2) = (gc[i - 1], gc[i], gc[i + 1]);
             let s = g1.signum();
-            if s * g1 > s * g0 || s * g1 > s * g2 {
+            // Only at a local minimum of |g| between samples of its sign (no zeros).
+            if s * g1 > s * g0 || s * g1 > s * g2 || g0 == 0.0 || g1 == 0.0 || g2 == 0.0 {
                 continue;
             }
             // Parabola through the three samples (divided differences), its vertex value.
@@ -383,7 +399,7 @@ fn refine<F: FnMut(f64) -> (f64, f64)>(
 enum Eval {
     Done(Piece),
     /// Split there; `true` when it is a root (not a near-touch).
-    Split(f64, bool),
+    Split(f64, Option<usize>),
     /// Out of budget (or a NaN value): the piece was not evaluated.
     Stop,
 }
@@ -396,6 +412,7 @@ fn eval_line_piece<F, W>(
     a: f64,
     b: f64,
     budget: &mut Budget,
+    qp: bool,
 ) -> Eval
 where
     F: FnMut(f64) -> (f64, f64),
@@ -444,25 +461,40 @@ where
                 return Eval::Stop;
             }
             if root > a + margin && root < b - margin {
-                return Eval::Split(root, true);
+                return Eval::Split(root, Some(comp));
             }
         }
-        Scan::Touch(x) if x > a + margin && x < b - margin => return Eval::Split(x, false),
+        Scan::Touch(x) if x > a + margin && x < b - margin => return Eval::Split(x, None),
         _ => {}
     }
     let mut k = ZERO;
     let mut g = ZERO;
+    let mut fq = [ZERO; 15];
     for i in 0..r.len() {
         let q = quantities(vals[i + 1].0, vals[i + 1].1);
-        let wt = weight(xs[i + 1]) * hl;
-        add(&mut k, &q, wt * r[i].1);
+        let wt = weight(xs[i + 1]);
+        for j in 0..5 {
+            fq[i][j] = q[j] * wt;
+        }
+        add(&mut k, &fq[i], hl * r[i].1);
         if r[i].2 != 0.0 {
-            add(&mut g, &q, wt * r[i].2);
+            add(&mut g, &fq[i], hl * r[i].2);
         }
     }
     let mut err = ZERO;
     for i in 0..5 {
         err[i] = (k[i] - g[i]).abs();
+    }
+    if qp {
+        let mut asc = ZERO;
+        for j in 0..5 {
+            let mean = k[j] / (2.0 * hl);
+            asc[j] = (0..r.len())
+                .map(|i| r[i].1 * (fq[i][j] - mean).abs())
+                .sum::<f64>()
+                * hl;
+        }
+        err = rescaled(&err, &asc);
     }
     Eval::Done(Piece {
         a,
@@ -471,6 +503,39 @@ where
         err,
         key: max5(&err),
     })
+}
+
+/// QUADPACK's error estimate of a Kronrod result from |K - G| and the Kronrod integral of
+/// |f - mean f| over the piece (`asc`): asc min(1, (200 |K - G| / asc)^1.5), and never below
+/// 50 epsilon of the piece's scale. On smooth pieces |K - G| is about the Gauss rule's error,
+/// far above the Kronrod rule's, which this rescaling reflects (qk15 in QUADPACK, scipy's quad).
+pub fn rescaled(kg: &Q, asc: &Q) -> Q {
+    let mut e = *kg;
+    for j in 0..5 {
+        if asc[j] > 0.0 && kg[j] > 0.0 {
+            e[j] = asc[j] * (200.0 * kg[j] / asc[j]).powf(1.5).min(1.0);
+        }
+        e[j] = e[j].max(50.0 * f64::EPSILON * asc[j]);
+    }
+    e
+}
+
+/// [`line`] with QUADPACK's rescaled error estimate per piece ([`rescaled`]) instead of the
+/// plain |K - G| (for the smooth pieces of the polar method's rays).
+pub fn line_qp<F, W>(
+    f: &mut F,
+    weight: &W,
+    breaks: &[f64],
+    eps_abs: f64,
+    tol_rel: f64,
+    min_len: f64,
+    budget: &mut Budget,
+) -> LineResult
+where
+    F: FnMut(f64) -> (f64, f64),
+    W: Fn(f64) -> f64,
+{
+    line_impl(f, weight, breaks, eps_abs, tol_rel, min_len, budget, true)
 }
 
 /// Adaptive integral of the five quantities of `f(x) = (D_pred, D_truth)` times `weight(x)`
@@ -489,6 +554,24 @@ where
     F: FnMut(f64) -> (f64, f64),
     W: Fn(f64) -> f64,
 {
+    line_impl(f, weight, breaks, eps_abs, tol_rel, min_len, budget, false)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn line_impl<F, W>(
+    f: &mut F,
+    weight: &W,
+    breaks: &[f64],
+    eps_abs: f64,
+    tol_rel: f64,
+    min_len: f64,
+    budget: &mut Budget,
+    qp: bool,
+) -> LineResult
+where
+    F: FnMut(f64) -> (f64, f64),
+    W: Fn(f64) -> f64,
+{
     let rule = Rule::for_pieces(breaks.len().saturating_sub(1));
     let mut heap: BinaryHeap<Piece> = BinaryHeap::new();
     let mut done: Vec<Piece> = Vec::new(); // too short to split further
@@ -501,18 +584,26 @@ where
     let mut total = ZERO;
     let mut total_err = ZERO;
     let mut roots = 0usize;
+    let mut gap = [0.0f64; 4];
+    let mut n_gap = 0usize;
     // Evaluates the pending ranges into `fresh` (splitting at kinks); false when the budget
     // stopped the work, in which case `fresh` is incomplete and the caller discards it.
     let process = |pending: &mut Vec<(f64, f64)>,
                    fresh: &mut Vec<Piece>,
                    budget: &mut Budget,
                    roots: &mut usize,
+                   gap: &mut [f64; 4],
+                   n_gap: &mut usize,
                    f: &mut F|
      -> bool {
         while let Some((a, b)) = pending.pop() {
-            match eval_line_piece(f, weight, rule, a, b, budget) {
-                Eval::Split(x, is_root) => {
-                    *roots += usize::from(is_root);
+            match eval_line_piece(f, weight, rule, a, b, budget, qp) {
+                Eval::Split(x, comp) => {
+                    *roots += usize::from(comp.is_some());
+                    if comp == Some(2) && *n_gap < 4 {
+                        gap[*n_gap] = x;
+                        *n_gap += 1;
+                    }
                     pending.push((a, x));
                     pending.push((x, b));
                 }
@@ -538,7 +629,15 @@ where
         }
     };
     let mut fresh: Vec<Piece> = Vec::new();
-    if !process(&mut pending, &mut fresh, budget, &mut roots, f) {
+    if !process(
+        &mut pending,
+        &mut fresh,
+        budget,
+        &mut roots,
+        &mut gap,
+        &mut n_gap,
+        f,
+    ) {
         // The first pass did not cover the range: no estimate of the integral exists.
         commit(&mut fresh, &mut heap, &mut done, &mut total, &mut total_err);
         let (value, err, pieces) = resum(&heap, &done);
@@ -548,6 +647,8 @@ where
             pieces,
             converged: false,
             roots,
+            gap_roots: gap,
+            n_gap,
             complete: false,
         };
     }
@@ -567,7 +668,15 @@ where
         pending.clear();
         pending.push((p.a, m));
         pending.push((m, p.b));
-        if !process(&mut pending, &mut fresh, budget, &mut roots, f) {
+        if !process(
+            &mut pending,
+            &mut fresh,
+            budget,
+            &mut roots,
+            &mut gap,
+            &mut n_gap,
+            f,
+        ) {
             // Out of budget mid-split: keep the piece as it was (the estimate stays whole).
             fresh.clear();
             heap.push(p);
@@ -584,6 +693,8 @@ where
         pieces,
         converged,
         roots,
+        gap_roots: gap,
+        n_gap,
         complete: true,
     }
 }
@@ -656,7 +767,7 @@ where
                 let x = 0.5 * (lo + hi);
                 let margin = 1e-9 * (b - a);
                 if x > a + margin && x < b - margin {
-                    return Eval::Split(x, true);
+                    return Eval::Split(x, Some(2));
                 }
             }
         }
@@ -753,6 +864,327 @@ where
             converged,
             roots: tangencies,
             complete,
+            ..Default::default()
+        },
+        calls,
+    )
+}
+
+/// The integrand of [`outer_mapped`]: line integrals, and a cheap locator of the angle where
+/// the crossing structure of the lines changes.
+pub trait Lines {
+    /// The line integral at `x`: (value, its error estimate, signature); `None` when the
+    /// budget stopped the work.
+    fn line(&mut self, x: f64, budget: &mut Budget) -> Option<(Q, Q, usize)>;
+    /// Where in (lo, hi) a crossing curve is tangent to the lines (the signatures at lo and
+    /// hi differ), located without line integrals; `None`: not found (the driver then bisects
+    /// on the signature with line integrals, as [`outer`] does).
+    fn locate(&mut self, _lo: f64, _hi: f64, _budget: &mut Budget) -> Option<f64> {
+        None
+    }
+}
+
+/// A piece of [`outer_mapped`] in its own variable t in [0, 1]: x(t) = a + (b - a) t, or,
+/// with a (x - x0)^(3/2) singularity at one end x0, x = x0 +- (b - a) (t or 1 - t)^2, which
+/// makes the integrand smooth in t (J = c0 + c1 s + c2 s^(3/2) + ... becomes a polynomial
+/// in t when s = t^2).
+#[derive(Debug, Clone, Copy)]
+struct Base {
+    a: f64,
+    b: f64,
+    sing_a: bool,
+    sing_b: bool,
+}
+
+impl Base {
+    #[inline]
+    fn x(&self, t: f64) -> (f64, f64) {
+        let h = self.b - self.a;
+        if self.sing_a {
+            (self.a + h * t * t, 2.0 * h * t)
+        } else if self.sing_b {
+            let u = 1.0 - t;
+            (self.b - h * u * u, 2.0 * h * u)
+        } else {
+            (self.a + h * t, h)
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct MPiece {
+    base: usize,
+    t0: f64,
+    t1: f64,
+    k: Q,
+    err: Q,
+    key: f64,
+}
+
+impl PartialEq for MPiece {
+    fn eq(&self, o: &Self) -> bool {
+        self.key.total_cmp(&o.key) == Ordering::Equal
+    }
+}
+impl Eq for MPiece {}
+impl PartialOrd for MPiece {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for MPiece {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.key.total_cmp(&o.key)
+    }
+}
+
+/// Adds the base piece [a, b] (singular ends flagged); one singular at both ends is cut in
+/// two at its midpoint, so every base has at most one.
+fn push_base(
+    bases: &mut Vec<Base>,
+    pending: &mut Vec<(usize, f64, f64)>,
+    a: f64,
+    b: f64,
+    sa: bool,
+    sb: bool,
+) {
+    if b <= a || b.is_nan() || a.is_nan() {
+        return;
+    }
+    if sa && sb {
+        let m = 0.5 * (a + b);
+        push_base(bases, pending, a, m, true, false);
+        push_base(bases, pending, m, b, false, true);
+        return;
+    }
+    bases.push(Base {
+        a,
+        b,
+        sing_a: sa,
+        sing_b: sb,
+    });
+    pending.push((bases.len() - 1, 0.0, 1.0));
+}
+
+/// [`outer`] with singular ends mapped out: `breaks` are sorted (x, singular) pairs; a
+/// piece next to a singular break (a tangency of a crossing curve or of a kink circle to
+/// the lines, where the line integral goes like |x - x0|^(3/2)) is integrated in t with
+/// x - x0 ~ t^2, so Gauss-Kronrod converges at its smooth rate there instead of by
+/// geometric refinement. Where the signatures of two neighbouring nodes differ, the
+/// integrand's [`Lines::locate`] finds the tangency (falling back to bisection on the
+/// signature to 1e-7 of the piece); the piece is split there and both sides are mapped.
+/// Returns the result and the number of line integrals.
+pub fn outer_mapped<L: Lines>(
+    g: &mut L,
+    breaks: &[(f64, bool)],
+    tol_rel: f64,
+    eps_abs: f64,
+    min_len: f64,
+    budget: &mut Budget,
+) -> (LineResult, usize) {
+    let r = &R15;
+    let span = breaks.last().map_or(0.0, |b| b.0) - breaks.first().map_or(0.0, |b| b.0);
+    let min_topo = 1e-9 * span;
+    let mut calls = 0usize;
+    let mut bases: Vec<Base> = Vec::new();
+    let mut pending: Vec<(usize, f64, f64)> = Vec::new();
+    for ab in breaks.windows(2) {
+        push_base(&mut bases, &mut pending, ab[0].0, ab[1].0, ab[0].1, ab[1].1);
+    }
+    enum E {
+        Done(MPiece),
+        Split(f64),
+        Stop,
+    }
+    const MAX_FALLBACKS: usize = 4;
+    let mut fallbacks = 0usize;
+    let eval = |g: &mut L,
+                bases: &[Base],
+                bi: usize,
+                t0: f64,
+                t1: f64,
+                budget: &mut Budget,
+                calls: &mut usize,
+                fallbacks: &mut usize|
+     -> E {
+        let base = bases[bi];
+        let hl = 0.5 * (t1 - t0);
+        let mid = 0.5 * (t0 + t1);
+        let mut k = ZERO;
+        let mut gs = ZERO;
+        let mut inner = ZERO;
+        let mut sig = [0usize; 15];
+        let mut xs = [0.0f64; 15];
+        let mut fv = [ZERO; 15];
+        for i in 0..r.len() {
+            let (x, dx) = base.x(mid + hl * r[i].0);
+            let Some((v, e, s)) = g.line(x, budget) else {
+                return E::Stop;
+            };
+            sig[i] = s;
+            xs[i] = x;
+            *calls += 1;
+            let w = hl * dx;
+            for j in 0..5 {
+                fv[i][j] = v[j] * dx;
+            }
+            add(&mut k, &v, w * r[i].1);
+            add(&mut inner, &e, (w * r[i].1).abs());
+            if r[i].2 != 0.0 {
+                add(&mut gs, &v, w * r[i].2);
+            }
+        }
+        let (xa, xb) = (base.x(t0).0, base.x(t1).0);
+        if xb - xa > min_topo {
+            if let Some(i) = (0..r.len() - 1).find(|&i| sig[i] != sig[i + 1]) {
+                let (lo, hi) = (xs[i], xs[i + 1]);
+                let x = match g.locate(lo, hi, budget) {
+                    Some(x) if x > lo && x < hi => x,
+                    _ if budget.stopped() => return E::Stop,
+                    // A change the locator cannot explain (a root counted on one ray and
+                    // not the next where it sits on a break): bisect a few, then leave
+                    // the rest to the adaptive refinement, so such flicker costs little.
+                    _ if *fallbacks >= MAX_FALLBACKS => f64::NAN,
+                    _ => {
+                        *fallbacks += 1;
+                        // Bisection on the signature, with line integrals.
+                        let (mut lo, mut hi) = (lo, hi);
+                        let s_lo = sig[i];
+                        for _ in 0..40 {
+                            if hi - lo <= 1e-7 * (xb - xa) {
+                                break;
+                            }
+                            let m = 0.5 * (lo + hi);
+                            let Some((_, _, s)) = g.line(m, budget) else {
+                                return E::Stop;
+                            };
+                            *calls += 1;
+                            if s == s_lo {
+                                lo = m;
+                            } else {
+                                hi = m;
+                            }
+                        }
+                        0.5 * (lo + hi)
+                    }
+                };
+                let margin = 1e-9 * (xb - xa);
+                if x > xa + margin && x < xb - margin {
+                    return E::Split(x);
+                }
+            }
+        }
+        let mut kg = ZERO;
+        let mut asc = ZERO;
+        for j in 0..5 {
+            kg[j] = (k[j] - gs[j]).abs();
+            let mean = k[j] / (2.0 * hl);
+            asc[j] = (0..r.len())
+                .map(|i| r[i].1 * (fv[i][j] - mean).abs())
+                .sum::<f64>()
+                * hl;
+        }
+        let kg = rescaled(&kg, &asc);
+        let mut err = ZERO;
+        for i in 0..5 {
+            err[i] = kg[i] + inner[i];
+        }
+        E::Done(MPiece {
+            base: bi,
+            t0,
+            t1,
+            k,
+            err,
+            key: max5(&err),
+        })
+    };
+    let mut heap: BinaryHeap<MPiece> = BinaryHeap::new();
+    let mut done: Vec<MPiece> = Vec::new();
+    let mut total = ZERO;
+    let mut total_err = ZERO;
+    let mut tangencies = 0usize;
+    let mut fresh: Vec<MPiece> = Vec::new();
+    let mut first = true;
+    let mut split: Option<MPiece> = None;
+    let mut complete = true;
+    let converged = loop {
+        let mut stopped = false;
+        while let Some((bi, t0, t1)) = pending.pop() {
+            match eval(g, &bases, bi, t0, t1, budget, &mut calls, &mut fallbacks) {
+                E::Split(x) => {
+                    tangencies += 1;
+                    let b = bases[bi];
+                    let (xa, xb) = (b.x(t0).0, b.x(t1).0);
+                    // The new pieces' outer ends keep a singular flag only if they are the base's.
+                    let sa = b.sing_a && t0 == 0.0;
+                    let sb = b.sing_b && t1 == 1.0;
+                    push_base(&mut bases, &mut pending, xa, x, sa, true);
+                    push_base(&mut bases, &mut pending, x, xb, true, sb);
+                }
+                E::Done(p) => fresh.push(p),
+                E::Stop => {
+                    stopped = true;
+                    break;
+                }
+            }
+        }
+        if stopped {
+            if first {
+                complete = false;
+                for p in fresh.drain(..) {
+                    heap.push(p);
+                }
+            } else if let Some(p) = split.take() {
+                fresh.clear();
+                heap.push(p);
+            }
+            break false;
+        }
+        first = false;
+        if let Some(p) = split.take() {
+            add(&mut total, &p.k, -1.0);
+            add(&mut total_err, &p.err, -1.0);
+        }
+        for p in fresh.drain(..) {
+            add(&mut total, &p.k, 1.0);
+            add(&mut total_err, &p.err, 1.0);
+            heap.push(p);
+        }
+        let target = eps_abs.max(tol_rel * total[0].max(total[1]));
+        if max5(&total_err) <= target {
+            break true;
+        }
+        if budget.exhausted() {
+            break false;
+        }
+        let Some(p) = heap.pop() else {
+            break false;
+        };
+        let b = bases[p.base];
+        if b.x(p.t1).0 - b.x(p.t0).0 <= min_len * span.max(f64::MIN_POSITIVE) {
+            done.push(p);
+            continue;
+        }
+        let m = 0.5 * (p.t0 + p.t1);
+        pending.push((p.base, p.t0, m));
+        pending.push((p.base, m, p.t1));
+        split = Some(p);
+    };
+    let mut value = ZERO;
+    let mut err = ZERO;
+    for p in heap.iter().chain(done.iter()) {
+        add(&mut value, &p.k, 1.0);
+        add(&mut err, &p.err, 1.0);
+    }
+    (
+        LineResult {
+            value,
+            err,
+            pieces: heap.len() + done.len(),
+            converged,
+            roots: tangencies,
+            complete,
+            ..Default::default()
         },
         calls,
     )

@@ -482,9 +482,9 @@ def test_zero_truth_is_an_error_not_nan():
 def test_budget_exhaustion_warns_and_reports(rng):
     p = RadialDepth(random_model(rng, 3), (0.2, 0.05))
     with pytest.warns(RuntimeWarning, match="not met"):
-        m = volume_metrics(p, GOOD, tol=1e-13, max_nodes=100_000)
-    assert not m.converged and np.isfinite(m.v_pred) and m.rel_error > 1e-13
-    assert m.nodes <= 100_000
+        m = volume_metrics(p, GOOD, tol=1e-12, max_nodes=50_000)
+    assert not m.converged and np.isfinite(m.v_pred) and m.rel_error > 1e-12
+    assert m.nodes <= 50_000
 
 
 @pytest.mark.parametrize("max_nodes", [1000, 5000, 2_000_000])
