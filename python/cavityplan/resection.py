@@ -469,3 +469,206 @@ def add_resect_parser(sub) -> None:
     r.add_argument("--overwrite", action="store_true", help="replace an existing plan file")
     r.add_argument("--no-progress", action="store_true", help="no progress bars (reconstruction of a scan folder)")
     r.set_defaults(func=resect_main)
+
+
+# -- closed-loop depth correction ----------------------------------------------------------------
+
+#: Prior strength of :func:`estimate_depth_gains`: the uncalibrated model counts as this many
+#: observed shots of its setting (chosen on held-out cases, ``docs/resection-planner.md``).
+GAIN_PRIOR_SHOTS = 2.0
+#: Range a depth gain is clipped to.
+GAIN_BOUNDS = (0.5, 2.0)
+
+
+def scale_depth_model(model, gain: float):
+    """The depth model with every depth multiplied by ``gain`` (> 0): f(s) and the slope term,
+    so ``depth_on_surface`` of the copy is ``gain`` times the original's (the output range
+    ``d_range`` and the absorption length scale; the reach radius does not change).
+
+    Raises ``TypeError`` for a non-model and ``ValueError`` for a gain that is not a finite
+    number > 0."""
+    from .model import DepthModel
+
+    if not isinstance(model, DepthModel):
+        raise TypeError(f"model: expected a DepthModel, got {type(model).__name__}")
+    g = float(gain) if isinstance(gain, (int, float, np.integer, np.floating)) and not isinstance(gain, bool) else float("nan")
+    if not (np.isfinite(g) and g > 0):
+        raise ValueError(f"gain: expected a finite number > 0, got {gain!r}")
+    m = DepthModel(
+        model.w1, model.b1, model.w2, model.b2, model.s_range, g * np.asarray(model.d_range),
+        absorption_length_mm=g * model.absorption_length_mm, normal_scale_mm=model.normal_scale_mm,
+    )
+    m.fit_info_ = dict(model.fit_info_) if model.fit_info_ is not None else None
+    return m
+
+
+class DepthCorrection:
+    """Outcome of :func:`estimate_depth_gains`.
+
+    Attributes
+    ----------
+    gains : ndarray (M,)
+        Shrunk depth gain of each model (1 where the model was not observed).
+    raw_gains : ndarray (M,)
+        The same without the prior (NaN where not observed), for reporting.
+    shots : ndarray (M,) of int
+        Shots of each model in the observations.
+    offsets_mm : ndarray (R,)
+        Height offset of each round's observation (a scan bias; nuisance).
+    rms_before_mm, rms_after_mm : float
+        RMS of observed - predicted over the observed nodes with gains 1 and with ``gains``.
+    """
+
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+    def models(self, models) -> list:
+        """The models scaled by their gains."""
+        return [scale_depth_model(m, float(g)) for m, g in zip(models, self.gains)]
+
+    def to_dict(self) -> dict:
+        return {
+            "gains": [round(float(g), 5) for g in self.gains],
+            "raw_gains": [None if not np.isfinite(g) else round(float(g), 5) for g in self.raw_gains],
+            "shots": [int(n) for n in self.shots],
+            "offsets_mm": [round(float(c), 6) for c in self.offsets_mm],
+            "rms_before_mm": round(float(self.rms_before_mm), 6),
+            "rms_after_mm": round(float(self.rms_after_mm), 6),
+        }
+
+    def __repr__(self) -> str:
+        return f"DepthCorrection(gains={np.round(self.gains, 4).tolist()}, shots={self.shots.tolist()})"
+
+
+def estimate_depth_gains(rounds, models, *, prior_shots: float = GAIN_PRIOR_SHOTS, bounds=GAIN_BOUNDS, iterations: int = 3, fd_step: float = 0.02) -> DepthCorrection:
+    """Estimates a depth gain per model from what fired shots actually removed.
+
+    Each round is ``(before, after, shots)``: the surface the shots were fired on (as the
+    planner saw it), the surface measured after them (NaN where the scan saw nothing) and the
+    shots (``(center_mm, incident_vector, model_index)`` or the plan file's dicts). The
+    observed surface is modelled as ``predict_shots(before, shots, [gain_m x model_m]) + c_r``
+    (a height offset per round absorbs a scan bias); the gains minimise the squared residual
+    over the observed nodes (area-weighted, Huber-weighted at 3 robust sigmas of the residual
+    where the shots reach, so a few lost scan nodes on a steep wall do not steer it) plus the
+    prior ``lambda_m (g_m - 1)^2`` that shrinks toward the uncalibrated model: ``lambda_m`` is
+    ``prior_shots`` times the information (sum of squared sensitivities) of one observed shot
+    of model m, so with n shots of a setting its gain moves about n / (n + prior_shots) of the
+    way from 1 to the data's value. Gauss-Newton with forward differences in the gains (the
+    composition is linear in them for vertical shots without a slope term), clipped to
+    ``bounds``.
+
+    Raises
+    ------
+    ValueError, TypeError
+        No model, a bad shot, a bad setting (naming the argument).
+    """
+    models = list(models) if models is not None else []
+    if not models:
+        raise ValueError("models: needs at least one DepthModel")
+    for k, m in enumerate(models):
+        _net(m, k)
+    if isinstance(prior_shots, bool) or not isinstance(prior_shots, (int, float)) or not (np.isfinite(prior_shots) and prior_shots >= 0):
+        raise ValueError(f"prior_shots: expected a finite number >= 0, got {prior_shots!r}")
+    lo, hi = (float(b) for b in bounds)
+    if not (0 < lo <= 1 <= hi and np.isfinite(hi)):
+        raise ValueError(f"bounds: expected (lo, hi) with 0 < lo <= 1 <= hi, got {bounds!r}")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations: expected an integer >= 1, got {iterations!r}")
+    M = len(models)
+    obs = []
+    nshots = np.zeros(M, dtype=int)
+    for r, item in enumerate(rounds):
+        try:
+            before, after, shots = item
+        except (TypeError, ValueError):
+            raise ValueError(f"rounds[{r}]: expected (before, after, shots)") from None
+        before = load_height_map(before, f"rounds[{r}].before")
+        after = load_height_map(after, f"rounds[{r}].after").resample(before)
+        c, v, mi = normalize_shots(shots, M)
+        if not mi:
+            continue
+        for m in mi:
+            nshots[m] += 1
+        mask = np.isfinite(after.z) & np.isfinite(before.z)
+        obs.append((before, after.z, (c, v, mi), mask))
+    R = len(obs)
+    present = [m for m in range(M) if nshots[m] > 0]
+    g = np.ones(M)
+    raw = np.full(M, np.nan)
+    offs = np.zeros(R)
+    if not present or R == 0:
+        return DepthCorrection(gains=g, raw_gains=raw, shots=nshots, offsets_mm=offs, rms_before_mm=0.0, rms_after_mm=0.0)
+
+    def predict(k, gains):
+        before, _, (c, v, mi), _ = obs[k]
+        sc = [scale_depth_model(models[m], gains[m]) if m in mi else models[m] for m in range(M)]
+        grid, z = _surface_arrays(before)
+        out, _, _ = _core.predict_shots(grid, z, c, v, mi, [s._net for s in sc])
+        return out
+
+    def residuals(gains, offsets):
+        res = []
+        for k, (_b, az, _, mask) in enumerate(obs):
+            p = predict(k, gains)
+            ok = mask & np.isfinite(p)
+            res.append((np.where(ok, az - p - offsets[k], 0.0), ok, p))
+        return res
+
+    cell = [o[0].dx * o[0].dy for o in obs]
+    rms0 = None
+    lam = np.zeros(M)
+    for it in range(iterations + 1):
+        res = residuals(g, offs)
+        sq = sum(float(np.sum(r[0] ** 2)) * cell[k] for k, r in enumerate(res))
+        area = sum(float(np.count_nonzero(r[1])) * cell[k] for k, r in enumerate(res))
+        rms = float(np.sqrt(sq / area)) if area > 0 else 0.0
+        if rms0 is None:
+            rms0 = rms
+        if it == iterations:
+            break
+        n = M + R
+        A = np.zeros((n, n))
+        b = np.zeros(n)
+        sens = []
+        for k, (_b, _az, (_c, _v, mi), _m) in enumerate(obs):
+            rk, ok, p = res[k]
+            J = np.zeros((n,) + rk.shape)
+            for m in set(mi):
+                gp = g.copy()
+                gp[m] += fd_step
+                pm = predict(k, gp)
+                J[m] = np.where(ok & np.isfinite(pm), (pm - p) / fd_step, 0.0)
+            J[M + k] = ok.astype(float)
+            touched = np.any(J[:M] != 0, axis=0)
+            w = ok.astype(float)
+            if np.count_nonzero(touched) > 10:
+                med = np.median(rk[touched])
+                sig = 1.4826 * np.median(np.abs(rk[touched] - med))
+                if sig > 0:
+                    a = np.abs(rk) / (3.0 * sig)
+                    w = np.where(a > 1, 1.0 / np.maximum(a, 1e-300), 1.0) * w
+            Jf = J.reshape(n, -1)
+            wf = (w * cell[k]).ravel()
+            A += (Jf * wf) @ Jf.T
+            b += (Jf * wf) @ rk.ravel()
+            sens.append(Jf[:M] ** 2 @ wf)
+        if it == 0:
+            info = np.sum(sens, axis=0)  # information of all observed shots at g = 1
+            lam = np.where(nshots > 0, prior_shots * info / np.maximum(nshots, 1), 0.0)
+            # the data's own value, for reporting: one unregularised step from 1
+            try:
+                d0 = np.linalg.lstsq(A + np.diag(np.where(nshots > 0, 0.0, 1.0).tolist() + [0.0] * R), b, rcond=None)[0]
+                raw = np.where(nshots > 0, 1.0 + d0[:M], np.nan)
+            except np.linalg.LinAlgError:
+                pass
+        P = A.copy()
+        P[:M, :M] += np.diag(lam + np.where(nshots > 0, 0.0, 1.0))
+        rhs = b.copy()
+        rhs[:M] -= lam * (g - 1.0)
+        try:
+            step = np.linalg.solve(P, rhs)
+        except np.linalg.LinAlgError:
+            step = np.linalg.lstsq(P, rhs, rcond=None)[0]
+        g = np.clip(g + np.where(nshots > 0, step[:M], 0.0), lo, hi)
+        offs = offs + step[M:]
+    return DepthCorrection(gains=g, raw_gains=np.clip(raw, lo, hi), shots=nshots, offsets_mm=offs, rms_before_mm=rms0, rms_after_mm=rms)

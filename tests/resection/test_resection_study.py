@@ -155,7 +155,8 @@ def test_study_machinery_on_a_tiny_case(tiny_case, tmp_path):
     png = study.case_figure(case, {"cl": (post, post, runs["cl"])}, tmp_path / "fig.png")
     assert png.stat().st_size > 1000
     saved = json.loads((out / "study.json").read_text())
-    assert saved["generator"] == study.GENERATOR and len(saved["runs"]) == 4
+    assert saved["generator"] == study.GENERATOR and len(saved["runs"]) == len(study.METHODS)
+    assert runs["cl"]["depth_corrections"] and not runs["cl-raw"]["depth_corrections"]
     # refuses to overwrite, and replaces only a previous study's outputs when asked
     with pytest.raises(FileExistsError, match="overwrite"):
         study.resection_study(

@@ -50,13 +50,19 @@ from .._files import prepare_output_dir
 
 MARKER = "study.json"
 GENERATOR = "cavityplan resection-study"
-METHODS = ("ff", "cl", "peer-ff", "peer-cl")
+METHODS = ("ff", "cl", "cl-raw", "peer-ff", "peer-cl", "peer-clc")
 METHOD_LABEL = {
     "ff": "ours feed-forward",
     "cl": "ours closed loop",
+    "cl-raw": "ours closed loop, no depth correction",
     "peer-ff": "peer feed-forward",
-    "peer-cl": "peer closed loop",
+    "peer-cl": "peer closed loop (as published)",
+    "peer-clc": "peer closed loop + our depth correction",
 }
+#: The closed-loop protocols that re-estimate the depth gains after every round.
+CORRECTED = ("cl", "peer-clc")
+#: The peer's protocols as published (the margin target is measured against these).
+PEER_AS_PUBLISHED = ("peer-ff", "peer-cl")
 _OUTPUTS = ("table.md", "figures", "runs", MARKER)
 
 
@@ -79,6 +85,8 @@ class StudySettings:
         three, ``("low", "mid", "high")``); the others are not fitted.
     scan_lateral_mm, scan_bscan_mm : spacing of the closed loop's OCT scans (columns along x,
         B-scans along y; the renderer's defaults).
+    gain_prior_shots : prior strength of the closed loop's depth correction (``cl``,
+        ``peer-clc``; :func:`cavityplan.resection.estimate_depth_gains`).
     """
 
     max_shots: int = 60
@@ -95,6 +103,7 @@ class StudySettings:
     levels: tuple | None = None
     scan_lateral_mm: float = 0.020
     scan_bscan_mm: float = 0.040
+    gain_prior_shots: float = 2.0
 
     def validate(self) -> None:
         for name in (
@@ -305,22 +314,31 @@ def run_method(
     out_dir: Path,
     peer=None,
     scan_seed: int = 0,
+    tissue=None,
 ):
-    """One protocol on one case; returns the record (metrics on the simulated post surface)."""
+    """One protocol on one case; returns the record (metrics on the simulated post surface).
+
+    ``tissue`` (a :class:`cavityplan.simulate.physics.Tissue` or name) replaces the case's
+    tissue in the phantom that is fired (a physics the models were not fitted on)."""
     from ..heightmap import resection_metrics
     from ..oct import read_scan, reconstruct
+    from ..resection import estimate_depth_gains
     from ..simulate import Phantom, SimShot, fire_shots, render_height_map_scan
     from ..simulate.heightmap_scan import HeightMapScanSettings
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    closed = method.endswith("cl")
-    phantom = Phantom(case.tissue, seed, case.surface.extent)
+    closed = method not in ("ff", "peer-ff")
+    correct = method in CORRECTED
+    phantom = Phantom(case.tissue if tissue is None else tissue, seed, case.surface.extent)
     true = case.surface
     measured = case.surface
     fired: list = []
     unseen: list = []  # per scan: fraction of case nodes the reconstruction missed
     plan_times: list = []
     plan_info: list = []
+    corrections: list = []
+    observed: list = []  # (surface before the round as measured, scan after it, shots)
+    base_models = list(models)
     predicted_first = None
     rounds = 0
     fire_seed = seed
@@ -368,9 +386,18 @@ def run_method(
         seen = HeightMap(rec.x, rec.y, rec.height_map, source=f"{case.name} scan {rounds}")
         from .. import predict_shots
 
+        seen = seen.resample(case.surface)
+        if correct:
+            # what the fired shots removed (this scan against the surface they were fired
+            # on) against what the models predicted: a depth gain per setting, pooled over
+            # every round so far, shrunk toward the uncalibrated models
+            t0 = time.perf_counter()
+            observed.append((measured, seen, batch))
+            corr = estimate_depth_gains(observed, base_models, prior_shots=st.gain_prior_shots)
+            models = corr.models(base_models)
+            corrections.append({**corr.to_dict(), "seconds": round(time.perf_counter() - t0, 4)})
         expected = predict_shots(measured, batch, models)
         expected = expected.with_z(np.where(np.isfinite(expected.z), expected.z, measured.z))
-        seen = seen.resample(case.surface)
         unseen.append(float(np.mean(~np.isfinite(seen.z))))
         measured = _fill(seen, expected)
         shutil.rmtree(scan_dir)  # the B-scans are big; the reconstruction is what the planner saw
@@ -386,14 +413,30 @@ def run_method(
         "plan_time_s": plan_times,
         "plan_time_total_s": float(sum(plan_times)),
         "plans": plan_info,
+        "depth_corrections": corrections,
     }
     if case.floor is None:
         rec.update(floor_violation_mm3=0.0, max_violation_depth_mm=0.0)
     return rec, predicted_first, true
 
 
+_CLI_WARM: list = []
+
+
+def cli_env() -> dict:
+    """Environment of a timed CLI call: ours with Python's bytecode cache on
+    (``PYTHONDONTWRITEBYTECODE`` dropped), as a ``pip install``-ed package runs: pip compiles
+    the bytecode at install, while an editable install in an environment that sets
+    ``PYTHONDONTWRITEBYTECODE=1`` would compile every module of the package on every call."""
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
 def time_cli(case: Case, model_files, st: StudySettings, out_dir: Path) -> float:
-    """Wall time of one ``cavityplan resect`` call on the case files, in a fresh process."""
+    """Wall time of one ``cavityplan resect`` call on the case files, in a fresh process
+    (:func:`cli_env`; the first call of a process is preceded by an untimed one that writes
+    the bytecode cache)."""
     plan = out_dir / "cli-plan.json"
     cmd = [
         sys.executable,
@@ -413,8 +456,12 @@ def time_cli(case: Case, model_files, st: StudySettings, out_dir: Path) -> float
     if st.floor_margin_mm is not None:
         cmd += ["--floor-margin", str(st.floor_margin_mm)]
     cmd += ["--out", str(plan), "--overwrite"]
+    env = cli_env()
+    if not _CLI_WARM:  # one untimed call writes the bytecode an installed package has
+        subprocess.run(cmd, capture_output=True, text=True, env=env)
+        _CLI_WARM.append(True)
     t = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     dt = time.perf_counter() - t
     if r.returncode != 0:
         raise RuntimeError(
@@ -575,12 +622,15 @@ def _summary(record: dict) -> dict:
         out["closed-loop mean dice"] = (
             f"{cl:.3f} (target >= 0.82: {'met' if cl >= 0.82 else 'NOT met'})"
         )
-        peers = [m for m in ("peer-cl", "peer-ff") if by[m]]
+        peers = [m for m in PEER_AS_PUBLISHED if by[m]]
         if peers:
             best = max(_mean(by[m], "dice") for m in peers)
-            out["margin over the peer's best mean dice"] = (
+            out["margin over the peer's best mean dice (as published)"] = (
                 f"{cl - best:+.3f} (target >= +0.07: {'met' if cl - best >= 0.07 else 'NOT met'})"
             )
+        if by["peer-clc"]:
+            pc = _mean(by["peer-clc"], "dice")
+            out["margin over the peer with our depth correction"] = f"{cl - pc:+.3f}"
     nviol = sum(1 for r in rows if r["floor_violation_mm3"] > 0)
     out["runs with a floor violation"] = (
         f"{nviol} of {len(rows)} ({'met' if nviol == 0 else 'NOT met'})"
@@ -640,7 +690,8 @@ def resection_study(
     seed : seeds the cases, the single-shot set, the fits, the phantoms, the firing, the scans
         and the peer.
     settings : the protocol (default :class:`StudySettings` or :data:`QUICK`).
-    methods : a subset of ``("ff", "cl", "peer-ff", "peer-cl")``.
+    methods : a subset of :data:`METHODS` (``cl-raw``: our closed loop without the depth
+        correction; ``peer-clc``: the peer with it).
     limit : only the first ``limit`` cases.
     model_files : {setting: depth-model JSON} to use instead of fitting (tests; the fitted
         models of another run).
