@@ -7,7 +7,9 @@ For every case of a resection-study folder (the cases ``simulate-resection`` wro
   settings: N = 24, H = 3, the same shot limit and floor margin);
 * our ``plan_resection`` call in process (with the core's own time and its phases);
 * our ``cavityplan resect`` CLI call in a fresh process (Python start, import, loading the
-  files, planning, writing the plan), wall time;
+  files, planning, writing the plan), wall time, with Python's bytecode cache on as in an
+  installed package (``cavityplan.experiments.resection.cli_env``: ``PYTHONDONTWRITEBYTECODE``
+  dropped; one untimed call first writes the cache);
 
 and prints the ratios peer / ours and peer / ours-CLI with the load average before and after.
 
@@ -36,6 +38,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     import cavityplan
     from cavityplan.experiments.peer_mpc import PeerSettings, plan_peer
+    from cavityplan.experiments.resection import cli_env
     from cavityplan.heightmap import HeightMap
 
     study = Path(a.study)
@@ -45,6 +48,8 @@ def main(argv=None) -> int:
         cases = [c for c in cases if c.name in a.cases]
     print(f"load average before: {os.getloadavg()}, cores {os.cpu_count()}")
     rows = []
+    env = cli_env()
+    warm = False
     with tempfile.TemporaryDirectory() as tmp:
         for case in cases:
             cj = json.loads((case / "case.json").read_text(encoding="utf-8"))
@@ -84,8 +89,11 @@ def main(argv=None) -> int:
                 str(Path(tmp) / "plan.json"),
                 "--overwrite",
             ]
+            if not warm:
+                subprocess.run(cmd, capture_output=True, text=True, env=env)
+                warm = True
             t = time.perf_counter()
-            r = subprocess.run(cmd, capture_output=True, text=True)
+            r = subprocess.run(cmd, capture_output=True, text=True, env=env)
             t_cli = time.perf_counter() - t
             if r.returncode != 0:
                 raise RuntimeError(f"cavityplan resect failed on {case.name}: {r.stderr[-400:]}")

@@ -281,8 +281,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _resect_parser() -> argparse.ArgumentParser:
+    """Only ``resect``'s parser: the planner's CLI call builds no other subcommand (they import
+    modules a plan does not need; issue 12 times this call against the peer's plan)."""
+    p = argparse.ArgumentParser(prog="cavityplan", description=__doc__)
+    from .resection import add_resect_parser
+
+    add_resect_parser(p.add_subparsers(dest="command", required=True))
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = (_resect_parser() if argv[:1] == ["resect"] else build_parser()).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileExistsError, FileNotFoundError, TypeError) as exc:
