@@ -474,7 +474,7 @@ def add_resect_parser(sub) -> None:
 # -- closed-loop depth correction ----------------------------------------------------------------
 
 #: Prior strength of :func:`estimate_depth_gains`: the uncalibrated model counts as this many
-#: observed shots of its setting (chosen on held-out cases, ``docs/resection-planner.md``).
+#: observed shots of its setting (docs/resection-planner.md says how it was chosen).
 GAIN_PRIOR_SHOTS = 2.0
 #: Range a depth gain is clipped to.
 GAIN_BOUNDS = (0.5, 2.0)
