@@ -218,27 +218,6 @@ pub struct PlanOutcome {
     pub phase_s: PhaseTimes,
 }
 
-/// A model's depth with its slope term left out: f(s) whatever the incidence. For vertical
-/// shots s does not depend on the surface, and d = f + l ln cos <= f, so the surface composed
-/// with these is a lower bound of the slope-aware prediction: the floor guard.
-struct Flat<'a, M: SurfaceDepth>(&'a M);
-
-impl<M: SurfaceDepth> SurfaceDepth for Flat<'_, M> {
-    fn depth_on_surface(&self, s: f64, _cos_theta: f64) -> (f64, f64, f64) {
-        let (d, g, _) = self.0.depth_on_surface(s, 1.0);
-        (d, g, 0.0)
-    }
-    fn reach(&self) -> f64 {
-        self.0.reach()
-    }
-    fn has_slope(&self) -> bool {
-        false
-    }
-    fn flat_batch(&self, s: &[f64], d: &mut [f64], fp: &mut [f64]) {
-        self.0.flat_batch(s, d, fp)
-    }
-}
-
 /// A planning problem on one grid. `target` and `floor` are on the surface grid (NaN: absent).
 pub struct Problem<'a, M: SurfaceDepth> {
     pub grid: Grid,
@@ -278,6 +257,9 @@ struct Ctx<'a, M: SurfaceDepth> {
     /// heights (the floor check of the insertion candidates uses them).
     guard_slack: f64,
     guard_z: Vec<f64>,
+    /// Crop nodes with a floor (L finite) and their index box [i0, i1, j0, j1).
+    floor_nodes: Vec<usize>,
+    floor_box: [usize; 4],
 }
 
 /// Wall time of the planner's phases (s): where a run's time goes.
@@ -415,31 +397,75 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             hits,
         );
         if self.guard && c.is_ok() {
-            // The floor guard's flat composition (vertical shots: the cheap batched path).
-            let flat: Vec<Flat<'_, M>> = self.models.iter().map(|m| Flat(*m)).collect();
-            let refs: Vec<&Flat<'_, M>> = flat.iter().collect();
-            let fc = compose(
-                &self.g,
-                self.z,
-                shots,
-                &refs,
-                &self.reach,
-                Params::None,
-                false,
-            )?;
-            let mut m = f64::INFINITY;
-            self.guard_z.clear();
-            for (idx, p) in fc.points.iter().enumerate() {
-                self.guard_z.push(p[2]);
-                let l = self.low[idx];
-                if p[2].is_finite() && l.is_finite() {
-                    m = m.min(p[2] - l);
-                }
-            }
-            self.guard_slack = m;
+            self.guard_flat(shots);
         }
         self.times.compose += t0.elapsed().as_secs_f64();
         c
+    }
+
+    /// The floor guard's flat composition (vertical shots, slope term left out) at the floor
+    /// nodes only: for vertical shots s is the distance of a node's column from the axis, so
+    /// z - sum_k f_k(s_k) there is what `compose` with the flat depths gives at those nodes
+    /// (bit for bit: the same s, the same batched f, the same subtraction order). Elsewhere L
+    /// is -inf and the guard checks nothing, so `guard_z` keeps the surface there.
+    fn guard_flat(&mut self, shots: &[Shot]) {
+        let g = self.g;
+        if self.guard_z.len() != self.z.len() {
+            self.guard_z = self.z.to_vec();
+        }
+        for &idx in &self.floor_nodes {
+            self.guard_z[idx] = self.z[idx];
+        }
+        let [fi0, fi1, fj0, fj1] = self.floor_box;
+        let (mut idxs, mut ss, mut d, mut fp) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for shot in shots {
+            let r = self.reach[shot.model];
+            if r <= 0.0 || fi0 >= fi1 {
+                continue;
+            }
+            let (cx, cy) = (shot.axis_point[0], shot.axis_point[1]);
+            let lo = |c: f64, o: f64, h: f64, n0: usize| -> usize {
+                (((c - r - o) / h).floor() - 1.0).max(n0 as f64) as usize
+            };
+            let hi = |c: f64, o: f64, h: f64, n1: usize| -> usize {
+                (((c + r - o) / h).ceil() + 2.0).clamp(0.0, n1 as f64) as usize
+            };
+            let (i0, i1) = (lo(cy, g.y0, g.dy, fi0), hi(cy, g.y0, g.dy, fi1));
+            let (j0, j1) = (lo(cx, g.x0, g.dx, fj0), hi(cx, g.x0, g.dx, fj1));
+            let r2 = r * r * (1.0 + 1e-12);
+            idxs.clear();
+            ss.clear();
+            for i in i0..i1 {
+                for j in j0..j1 {
+                    let idx = i * g.nx + j;
+                    if !self.low[idx].is_finite() {
+                        continue;
+                    }
+                    let (ex, ey) = (g.x(j) - cx, g.y(i) - cy);
+                    let s2 = ex * ex + ey * ey;
+                    if s2 >= r2 {
+                        continue;
+                    }
+                    let s = s2.sqrt();
+                    if s >= r {
+                        continue;
+                    }
+                    idxs.push(idx);
+                    ss.push(s);
+                }
+            }
+            d.resize(ss.len(), 0.0);
+            fp.resize(ss.len(), 0.0);
+            self.models[shot.model].flat_batch(&ss, &mut d, &mut fp);
+            for (q, &idx) in idxs.iter().enumerate() {
+                self.guard_z[idx] += d[q] * -1.0;
+            }
+        }
+        let mut m = f64::INFINITY;
+        for &idx in &self.floor_nodes {
+            m = m.min(self.guard_z[idx] - self.low[idx]);
+        }
+        self.guard_slack = m;
     }
 
     /// Best vertical shot to append: (gain, shot) or None.
@@ -1300,7 +1326,26 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
             && problem.models.iter().any(|m| m.has_slope()),
         guard_slack: f64::INFINITY,
         guard_z: Vec::new(),
+        floor_nodes: Vec::new(),
+        floor_box: [0; 4],
     };
+    {
+        let (mut b, mut nodes) = ([usize::MAX, 0, usize::MAX, 0], Vec::new());
+        for i in 0..cx.g.ny {
+            for j in 0..cx.g.nx {
+                let idx = i * cx.g.nx + j;
+                if cx.low[idx].is_finite() {
+                    nodes.push(idx);
+                    b = [b[0].min(i), b[1].max(i + 1), b[2].min(j), b[3].max(j + 1)];
+                }
+            }
+        }
+        if nodes.is_empty() {
+            b = [0; 4];
+        }
+        cx.floor_nodes = nodes;
+        cx.floor_box = b;
+    }
     let empty = cx.compose(&[], Params::None, false)?;
     let cost_empty = cx.evaluate(&empty).cost;
     let min_gain = settings.min_gain.unwrap_or(1e-3 * cost_empty).max(1e-15);

@@ -222,3 +222,68 @@ fn settings_are_validated_naming_the_field() {
         .to_string()
         .starts_with("floor_margin_mm"));
 }
+
+#[test]
+fn floor_guard_keeps_the_flat_depth_bound_at_the_floor_nodes() {
+    // A slope-term model under a floor: the plan must keep floor + margin also when its shots
+    // are composed with the flat depth f(s) (the guard, evaluated at the floor nodes only).
+    let (g, z) = setup();
+    let slope = crater(0.15, 0.9).with_absorption_length(0.12).unwrap();
+    let flat = crater(0.15, 0.9);
+    let mut target = vec![f64::NAN; g.len()];
+    let mut floor = vec![f64::NAN; g.len()];
+    for i in 0..g.ny {
+        for j in 0..g.nx {
+            let (x, y) = (g.x(j), g.y(i));
+            if x.abs() < 0.7 && y.abs() < 0.6 {
+                target[i * g.nx + j] = 0.1 - 0.35;
+            }
+            if x.abs() < 0.15 {
+                floor[i * g.nx + j] = 0.1 - 0.2;
+            }
+        }
+    }
+    let margin = 0.02;
+    let p = Problem {
+        grid: g,
+        surface: &z,
+        target: &target,
+        floor: Some(&floor),
+        models: vec![&slope],
+    };
+    let s = Settings {
+        floor_margin: margin,
+        ..Settings::default()
+    };
+    let r = plan(&p, &s).unwrap();
+    assert!(r.shots.len() >= 2, "{} shots: {}", r.shots.len(), r.message);
+    let shots: Vec<Shot> = r.shots.iter().map(|s| s.shot).collect();
+    let fc = compose(
+        &g,
+        &z,
+        &shots,
+        &[&flat],
+        &[reach_radius(&flat)],
+        Params::None,
+        false,
+    )
+    .unwrap();
+    let mut tight = f64::INFINITY;
+    for (k, p) in fc.points.iter().enumerate() {
+        if floor[k].is_finite() {
+            let slack = p[2] - (floor[k] + margin);
+            assert!(
+                slack >= -1e-9,
+                "node {k}: flat bound {} below floor + margin {}",
+                p[2],
+                floor[k] + margin
+            );
+            tight = tight.min(slack);
+        }
+    }
+    // the guard binds (the plan goes close to it), so the check is not vacuous
+    assert!(
+        tight < 0.05,
+        "closest approach of the flat bound to floor + margin: {tight} mm"
+    );
+}
