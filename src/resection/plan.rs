@@ -458,7 +458,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             fp.resize(ss.len(), 0.0);
             self.models[shot.model].flat_batch(&ss, &mut d, &mut fp);
             for (q, &idx) in idxs.iter().enumerate() {
-                self.guard_z[idx] += d[q] * -1.0;
+                self.guard_z[idx] -= d[q]; // p + d v_z with v_z = -1
             }
         }
         let mut m = f64::INFINITY;
