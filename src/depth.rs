@@ -517,13 +517,7 @@ mod tests {
     fn eval_into_equals_scalar_path() {
         let n = net();
         let s: Vec<f64> = (0..150).map(|i| -0.5 + 0.017 * i as f64).collect();
-        let (mut d, mut g) = (vec![0.0; s.len()], vec![0.0; s.len()]);
-        n.eval_into(&s, &mut d, &mut g);
-        for i in 0..s.len() {
-            let (a, b) = n.value_and_derivative(s[i]);
-            assert!((a - d[i]).abs() <= 1e-15 * (1.0 + a.abs()));
-            assert!((b - g[i]).abs() <= 1e-14 * (1.0 + b.abs()));
-        }
+        assert_eval_into_matches_scalar(&n, &s);
     }
 
     #[test]
@@ -667,30 +661,15 @@ mod tests {
         }
     }
 
-    #[test]
-    fn rejects_bad_shapes_and_ranges() {
-        let e = DepthNet::new(
-            vec![1.0],
-            vec![1.0, 2.0],
-            vec![1.0],
-            0.0,
-            [0.0, 1.0],
-            [0.0, 1.0],
-        );
-        assert!(matches!(e, Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "b1"));
-        let e = DepthNet::new(vec![1.0], vec![1.0], vec![1.0], 0.0, [1.0, 1.0], [0.0, 1.0]);
-        assert!(matches!(e, Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "s_range"));
-        let e = DepthNet::new(
-            vec![1.0],
-            vec![1.0],
-            vec![f64::NAN],
-            0.0,
-            [0.0, 1.0],
-            [0.0, 1.0],
-        );
-        assert!(matches!(e, Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "w2"));
-        let e = DepthNet::new(vec![], vec![], vec![], 0.0, [0.0, 1.0], [0.0, 1.0]);
-        assert!(e.is_err());
+    /// A one-unit network (b2 = 0) from the parameters a rejection test varies.
+    fn one_unit(
+        w1: Vec<f64>,
+        b1: Vec<f64>,
+        w2: Vec<f64>,
+        s_range: [f64; 2],
+        d_range: [f64; 2],
+    ) -> Result<DepthNet> {
+        DepthNet::new(w1, b1, w2, 0.0, s_range, d_range)
     }
 
     fn arg_of(e: Result<DepthNet>) -> String {
@@ -700,58 +679,48 @@ mod tests {
         }
     }
 
+    /// `eval_into` on `s` equals the scalar path point by point, and both are finite.
+    fn assert_eval_into_matches_scalar(n: &DepthNet, s: &[f64]) {
+        let (mut d, mut g) = (vec![0.0; s.len()], vec![0.0; s.len()]);
+        n.eval_into(s, &mut d, &mut g);
+        for i in 0..s.len() {
+            let (a, b) = n.value_and_derivative(s[i]);
+            assert!(d[i].is_finite() && g[i].is_finite() && a.is_finite() && b.is_finite());
+            assert!((a - d[i]).abs() <= 1e-15 * (1.0 + a.abs()), "s={}", s[i]);
+            assert!((b - g[i]).abs() <= 1e-14 * (1.0 + b.abs()), "s={}", s[i]);
+        }
+    }
+
+    #[test]
+    fn rejects_bad_shapes_and_ranges() {
+        let (unit, v1) = ([0.0, 1.0], || vec![1.0]);
+        let cases = [
+            (one_unit(v1(), vec![1.0, 2.0], v1(), unit, unit), "b1"),
+            (one_unit(v1(), v1(), v1(), [1.0, 1.0], unit), "s_range"),
+            (one_unit(v1(), v1(), vec![f64::NAN], unit, unit), "w2"),
+        ];
+        for (e, arg) in cases {
+            assert_eq!(arg_of(e), arg);
+        }
+        assert!(one_unit(vec![], vec![], vec![], unit, unit).is_err());
+    }
+
     #[test]
     fn rejects_parameters_that_cannot_be_evaluated() {
         // Issue 13 class 4: s_range of width 5e-324, d_range of +-1e308, weights of 1e300.
-        let tiny = [0.0, 5e-324];
-        let e = DepthNet::new(vec![1.0], vec![0.0], vec![1.0], 0.0, tiny, [0.0, 1.0]);
-        assert_eq!(arg_of(e), "s_range");
-        let e = DepthNet::new(
-            vec![1.0],
-            vec![0.0],
-            vec![1.0],
-            0.0,
-            [-1e308, 1e308],
-            [0.0, 1.0],
-        );
-        assert_eq!(arg_of(e), "s_range");
-        let e = DepthNet::new(
-            vec![1.0],
-            vec![0.0],
-            vec![1.0],
-            0.0,
-            [0.0, 1.0],
-            [-1e308, 1e308],
-        );
-        assert_eq!(arg_of(e), "d_range");
-        let e = DepthNet::new(
-            vec![1.0],
-            vec![0.0],
-            vec![1e300],
-            0.0,
-            [0.0, 1.0],
-            [0.0, 1e10],
-        );
-        assert_eq!(arg_of(e), "w2");
-        let e = DepthNet::new(
-            vec![1e300],
-            vec![0.0],
-            vec![1e10],
-            0.0,
-            [0.0, 1e-10],
-            [0.0, 1.0],
-        );
-        assert_eq!(arg_of(e), "w1");
+        let unit = [0.0, 1.0];
+        let cases = [
+            (vec![1.0], vec![1.0], [0.0, 5e-324], unit, "s_range"),
+            (vec![1.0], vec![1.0], [-1e308, 1e308], unit, "s_range"),
+            (vec![1.0], vec![1.0], unit, [-1e308, 1e308], "d_range"),
+            (vec![1.0], vec![1e300], unit, [0.0, 1e10], "w2"),
+            (vec![1e300], vec![1e10], [0.0, 1e-10], unit, "w1"),
+        ];
+        for (w1, w2, s_range, d_range, arg) in cases {
+            assert_eq!(arg_of(one_unit(w1, vec![0.0], w2, s_range, d_range)), arg);
+        }
         // Extreme but evaluable: accepted, and finite everywhere.
-        let n = DepthNet::new(
-            vec![1e300],
-            vec![0.0],
-            vec![1.0],
-            0.0,
-            [0.0, 1.0],
-            [0.0, 1.0],
-        )
-        .unwrap();
+        let n = one_unit(vec![1e300], vec![0.0], vec![1.0], unit, unit).unwrap();
         for s in [-1e308, -1.0, 0.0, 0.5, 1e308, f64::MAX] {
             let (d, g) = n.value_and_derivative(s);
             assert!(d.is_finite() && g.is_finite(), "s={s}: {d} {g}");
@@ -769,16 +738,6 @@ mod tests {
             [0.0, 1.0],
         )
         .unwrap();
-        let s = [f64::MAX, -f64::MAX, 1e300, 0.25];
-        let (mut d, mut g) = ([0.0; 4], [0.0; 4]);
-        n.eval_into(&s, &mut d, &mut g);
-        for i in 0..4 {
-            let (a, b) = n.value_and_derivative(s[i]);
-            assert!(d[i].is_finite() && g[i].is_finite() && a.is_finite() && b.is_finite());
-            assert!(
-                (a - d[i]).abs() <= 1e-15 * (1.0 + a.abs())
-                    && (b - g[i]).abs() <= 1e-14 * (1.0 + b.abs())
-            );
-        }
+        assert_eval_into_matches_scalar(&n, &[f64::MAX, -f64::MAX, 1e300, 0.25]);
     }
 }

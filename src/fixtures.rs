@@ -68,9 +68,10 @@ pub fn paper_cases(mut offset: impl FnMut() -> (f64, f64)) -> Vec<([f64; 6], [f6
     out
 }
 
-/// The one-unit network of the kinematics benches and the boundary benches
-/// (`benches/bench_boundary.py`'s model): w1 = -2.5, b1 = 0.3, w2 = 1.1, b2 = 0.05,
-/// s in [0, 1.5] mm, d in [0, 0.8] mm.
+/// The one-unit network of the kinematics benches, the boundary benches
+/// (`benches/bench_boundary.py`'s model, also `cavityplan demo`'s) and the resection
+/// prediction tests: w1 = -2.5, b1 = 0.3, w2 = 1.1, b2 = 0.05, s in [0, 1.5] mm,
+/// d in [0, 0.8] mm.
 pub fn bench_net() -> crate::Result<DepthNet> {
     DepthNet::new(
         vec![-2.5],

@@ -39,6 +39,38 @@ fn setup(rng: &mut ChaCha8Rng, m: usize) -> (Vec<[f64; 3]>, Config) {
     (pts, cfg)
 }
 
+/// Step of the central differences of the configuration's coordinates.
+const FD_STEP: f64 = 1e-6;
+
+/// The cavities at X + h e_j and X - h e_j (X = `cfg.x()`, h = [`FD_STEP`]).
+fn at_x_plus_minus(cfg: &Config, j: usize, eval: impl Fn(&Config) -> Cavity) -> (Cavity, Cavity) {
+    let (mut xp, mut xm) = (cfg.x(), cfg.x());
+    xp[j] += FD_STEP;
+    xm[j] -= FD_STEP;
+    (
+        eval(&Config::from_x(&xp).unwrap()),
+        eval(&Config::from_x(&xm).unwrap()),
+    )
+}
+
+/// dq_k/dX_j by central differences of (`qp`, `qm`) agrees with the analytic `an(i)` in each row i.
+fn assert_central_difference(
+    qp: &Cavity,
+    qm: &Cavity,
+    k: usize,
+    an: impl Fn(usize) -> f64,
+    what: &str,
+) {
+    for i in 0..3 {
+        let fd = (qp.points[k][i] - qm.points[k][i]) / (2.0 * FD_STEP);
+        let an = an(i);
+        assert!(
+            (fd - an).abs() <= 1e-6 * (1.0 + an.abs()),
+            "{what} point {k} row {i}: {fd} vs {an}"
+        );
+    }
+}
+
 #[test]
 fn jacobian_matches_central_differences() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -46,24 +78,10 @@ fn jacobian_matches_central_differences() {
         let n = net(h, &mut rng);
         let (pts, cfg) = setup(&mut rng, 40);
         let jac = jacobian(&pts, &cfg, &n, false).unwrap();
-        let x = cfg.x();
         for j in 0..6 {
-            let step = 1e-6;
-            let mut xp = x;
-            let mut xm = x;
-            xp[j] += step;
-            xm[j] -= step;
-            let qp = forward(&pts, &Config::from_x(&xp).unwrap(), &n, false).unwrap();
-            let qm = forward(&pts, &Config::from_x(&xm).unwrap(), &n, false).unwrap();
+            let (qp, qm) = at_x_plus_minus(&cfg, j, |c| forward(&pts, c, &n, false).unwrap());
             for k in 0..pts.len() {
-                for i in 0..3 {
-                    let fd = (qp.points[k][i] - qm.points[k][i]) / (2.0 * step);
-                    let an = jac[k][i][j];
-                    assert!(
-                        (fd - an).abs() <= 1e-6 * (1.0 + an.abs()),
-                        "H={h} k={k} i={i} j={j}: {fd} vs {an}"
-                    );
-                }
+                assert_central_difference(&qp, &qm, k, |i| jac[k][i][j], &format!("H={h} j={j}"));
             }
         }
     }
@@ -249,19 +267,7 @@ fn evaluate_into_checks_buffers_and_fills_every_slot() {
         matches!(bad, Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "points"),
         "{bad:?}"
     );
-    evaluate_into(
-        &pts,
-        &cfg,
-        &n,
-        false,
-        Outputs {
-            depth: d,
-            s,
-            points: q,
-            jacobian: j,
-        },
-    )
-    .unwrap();
+    evaluate_into(&pts, &cfg, &n, false, out(&mut b)).unwrap();
     assert!(bits(&b).iter().all(|&x| f64::from_bits(x).is_finite()));
     let e = evaluate(
         &pts,
@@ -306,18 +312,12 @@ fn on_surface_jacobian_matches_central_differences() {
             })
             .collect();
         let (_, jac) = evaluate_on_surface(&pts, &normals, &cfg, &net, true).unwrap();
-        let x = cfg.x();
-        let h = 1e-6;
         for k in 0..6 {
-            let (mut xp, mut xm) = (x, x);
-            xp[k] += h;
-            xm[k] -= h;
-            let (qp, _) =
-                evaluate_on_surface(&pts, &normals, &Config::from_x(&xp).unwrap(), &net, false)
-                    .unwrap();
-            let (qm, _) =
-                evaluate_on_surface(&pts, &normals, &Config::from_x(&xm).unwrap(), &net, false)
-                    .unwrap();
+            let (qp, qm) = at_x_plus_minus(&cfg, k, |c| {
+                evaluate_on_surface(&pts, &normals, c, &net, false)
+                    .unwrap()
+                    .0
+            });
             for p in 0..pts.len() {
                 // skip the kinks of the threshold gate (one-sided differences there)
                 let dp = qp.depth[p];
@@ -325,14 +325,8 @@ fn on_surface_jacobian_matches_central_differences() {
                 if (dp == 0.0) != (dm == 0.0) || dp.abs() < 1e-5 || dm.abs() < 1e-5 {
                     continue;
                 }
-                for i in 0..3 {
-                    let fd = (qp.points[p][i] - qm.points[p][i]) / (2.0 * h);
-                    let an = jac[p][6 * i + k];
-                    assert!(
-                        (fd - an).abs() <= 1e-6 * (1.0 + an.abs()),
-                        "case {case} point {p} row {i} col {k}: {fd} vs {an}"
-                    );
-                }
+                let an = |i: usize| jac[p][6 * i + k];
+                assert_central_difference(&qp, &qm, p, an, &format!("case {case} col {k}"));
             }
         }
     }

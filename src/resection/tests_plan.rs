@@ -36,6 +36,22 @@ pub fn dice(pre: &[f64], post: &[f64], target: &[f64]) -> f64 {
     2.0 * vo / (vr + vt)
 }
 
+/// The problem of cutting `target` out of `surface` with `models` and no floor.
+fn without_floor<'a>(
+    grid: Grid,
+    surface: &'a [f64],
+    target: &'a [f64],
+    models: Vec<&'a DepthNet>,
+) -> Problem<'a, DepthNet> {
+    Problem {
+        grid,
+        surface,
+        target,
+        floor: None,
+        models,
+    }
+}
+
 fn setup() -> (Grid, Vec<f64>) {
     let g = Grid::new(-1.5, -1.5, 0.025, 0.025, 121, 121).unwrap();
     let z = vec![0.1; g.len()];
@@ -66,13 +82,7 @@ fn recovers_a_target_made_by_the_model() {
     let reach = [reach_radius(&m0), reach_radius(&m1)];
     let tc = compose(&g, &z, &shots, &nets, &reach, Params::None, false).unwrap();
     let target = height_map(&g, &tc);
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: None,
-        models: vec![&m0, &m1],
-    };
+    let p = without_floor(g, &z, &target, vec![&m0, &m1]);
     let r = plan(&p, &Settings::default()).unwrap();
     let dc = dice(&z, &r.predicted, &target);
     eprintln!(
@@ -158,13 +168,7 @@ fn target_above_the_surface_gives_the_empty_plan() {
     let (g, z) = setup();
     let m0 = crater(0.15, 0.9);
     let target = vec![0.5; g.len()];
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: None,
-        models: vec![&m0],
-    };
+    let p = without_floor(g, &z, &target, vec![&m0]);
     let r = plan(&p, &Settings::default()).unwrap();
     assert!(r.shots.is_empty());
     assert_eq!(r.status, Status::NothingToRemove);
@@ -184,13 +188,7 @@ fn shot_limit_holds_and_is_reported() {
             }
         })
         .collect();
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: None,
-        models: vec![&m0],
-    };
+    let p = without_floor(g, &z, &target, vec![&m0]);
     let s = Settings {
         max_shots: 3,
         ..Settings::default()
@@ -203,22 +201,24 @@ fn shot_limit_holds_and_is_reported() {
 
 #[test]
 fn settings_are_validated_naming_the_field() {
-    let s = Settings {
-        max_tilt_deg: 70.0,
-        ..Settings::default()
-    };
-    assert!(s
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .starts_with("max_tilt_deg"));
-    let s = Settings {
-        floor_margin: f64::NAN,
-        ..Settings::default()
-    };
-    assert!(s
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .starts_with("floor_margin_mm"));
+    let cases = [
+        (
+            Settings {
+                max_tilt_deg: 70.0,
+                ..Settings::default()
+            },
+            "max_tilt_deg",
+        ),
+        (
+            Settings {
+                floor_margin: f64::NAN,
+                ..Settings::default()
+            },
+            "floor_margin_mm",
+        ),
+    ];
+    for (s, field) in cases {
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.starts_with(field), "{field}: {e}");
+    }
 }

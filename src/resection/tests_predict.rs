@@ -290,15 +290,7 @@ fn slope_averaging_keeps_a_plane_and_flattens_a_pit() {
 fn one_vertical_shot_on_a_plane_is_the_model() {
     let g = Grid::new(-1.0, -1.0, 0.02, 0.02, 101, 101).unwrap();
     let z = vec![0.25; g.len()];
-    let net = DepthNet::new(
-        vec![-2.5],
-        vec![0.3],
-        vec![1.1],
-        0.05,
-        [0.0, 1.5],
-        [0.0, 0.8],
-    )
-    .unwrap();
+    let net = crate::fixtures::bench_net().unwrap();
     let r = reach_radius(&net);
     assert!(r > 0.0 && net.value(r) <= 1e-4f64.max(1e-3 * net.value(0.0)) + 1e-12);
     let sh = [Shot {
@@ -381,15 +373,7 @@ fn a_slope_term_cuts_by_the_incidence_on_a_tilted_plane() {
     let g = Grid::new(-1.0, -1.0, 0.02, 0.02, 101, 101).unwrap();
     let a = 0.4;
     let z: Vec<f64> = (0..g.len()).map(|k| a * g.x(k % g.nx)).collect();
-    let plain = DepthNet::new(
-        vec![-2.5],
-        vec![0.3],
-        vec![1.1],
-        0.05,
-        [0.0, 1.5],
-        [0.0, 0.8],
-    )
-    .unwrap();
+    let plain = crate::fixtures::bench_net().unwrap();
     let sloped = plain.clone().with_absorption_length(0.05).unwrap();
     assert!(sloped.has_slope() && !plain.has_slope());
     let sh = [Shot {
