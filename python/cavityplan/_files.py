@@ -25,6 +25,9 @@ __all__ = [
     "atomic_write",
     "check_not_inside",
     "check_outputs",
+    "prepare_output_dir",
+    "read_marker",
+    "remove_outputs",
     "remove_written",
     "safe_name",
     "safe_relpath",
@@ -211,6 +214,38 @@ def prepare_output_dir(out, overwrite: bool, *, replaces: str) -> bool:
     if not overwrite:
         raise FileExistsError(f"{out}: exists and is not empty; pass overwrite=True (--overwrite) to replace {replaces} there")
     return False
+
+
+def read_marker(path) -> dict | None:
+    """The JSON object a tool left at ``path`` to mark a folder as its own, or None.
+
+    None when the file is missing, unreadable, not JSON, nested too deeply or not a JSON object:
+    whatever it holds, it is not a marker the caller may trust to overwrite the folder.
+    """
+    import json
+
+    try:
+        obj = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def remove_outputs(out, names) -> None:
+    """Removes the top-level outputs ``names`` (the tool's own fixed file and folder names) from ``out``.
+
+    For a tool whose outputs are whole files and folders of fixed names; a tool that writes
+    beside a user's files records what it wrote and uses :func:`remove_written`.
+    """
+    import shutil
+
+    out = Path(out)
+    for name in names:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
 
 
 @contextlib.contextmanager

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._files import check_not_inside, safe_name
+from .._files import check_not_inside, prepare_output_dir, read_marker, remove_outputs, safe_name
 
 MARKER = "reproduce.json"
 _OUTPUTS = ("table1.md", "table1.csv", "table1.json", "table2.md", "table2.json", "tuples.csv", "models", "figures", MARKER)
@@ -34,27 +34,12 @@ _OUTPUTS = ("table1.md", "table1.csv", "table1.json", "table2.md", "table2.json"
 
 def _prepare(out: Path, overwrite: bool, keep=None) -> None:
     """Creates ``out`` or clears a previous run's outputs (never ``keep``, the input dataset)."""
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out}: exists and is not a folder")
-    if not out.exists() or not any(out.iterdir()):
-        out.mkdir(parents=True, exist_ok=True)
-        return False
-    if not overwrite:
-        raise FileExistsError(f"{out}: exists and is not empty; pass --overwrite (overwrite=True) to replace a previous reproduce run there")
-    marker = out / MARKER
-    try:
-        prev = json.loads(marker.read_text())
-        ok = prev.get("generator") == "cavityplan reproduce"
-    except (OSError, ValueError, AttributeError, RecursionError):
-        ok = False
-    if not ok:
+    if prepare_output_dir(out, overwrite, replaces="a previous reproduce run"):
+        return
+    prev = read_marker(out / MARKER)
+    if prev is None or prev.get("generator") != "cavityplan reproduce":
         raise FileExistsError(f"{out}: is not empty and holds no {MARKER} of a previous run; refusing to overwrite it even with --overwrite")
-    for name in _OUTPUTS:
-        p = out / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    remove_outputs(out, _OUTPUTS)
     sim = out / "dataset"
     inside = keep is not None and (Path(keep).resolve() == sim.resolve() or sim.resolve() in Path(keep).resolve().parents)
     if prev.get("simulated") and sim.is_dir() and not inside:
