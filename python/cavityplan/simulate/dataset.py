@@ -28,13 +28,14 @@ from .._files import (
     atomic_write,
     check_outputs,
     prepare_output_dir,
+    read_marker,
     remove_written,
     safe_name,
     safe_relpath,
 )
 from .families import get_family
 from .physics import BEAM, LASER, TISSUES, Tissue, ablation_depth, realise_shot
-from .render import OctSettings, render_bscan
+from .render import OctSettings, render_stack, scan_header
 from .surfaces import curved_surface, tilted_plane
 from .truth import DEPTH_FILE, PRE_SURFACE_FILE, TRUTH_FILE, Truth
 
@@ -341,33 +342,11 @@ def simulate_cavity(
     slope = np.hypot(gx, gy)
     ablated = truth.depth_at(XI, YI) > 0.005
     surface_rows = (origin_z - Zpost) / s.axial_spacing_mm
-    rr = np.random.default_rng(render_ss)
-    oct_ = s.oct
-    gain_db = float(oct_.gain_rms_db * rr.standard_normal())
-    ref_row = float(rr.uniform(8, 0.35 * s.rows)) if rr.random() < oct_.reference_line_rate else None
-    sat_flags = rr.random(nb) < oct_.saturated_column_rate
-    bscan_seeds = render_ss.spawn(nb)
-    full = 65535 if s.bit_depth == 16 else 255
+    ref_row, bscans = render_stack(np.random.default_rng(render_ss), render_ss, surface_rows, slope, ablated, rows=s.rows, scan=s, tissue=tissue)
     saturated: dict[int, list[int]] = {}
 
     def render():
-        for j in range(nb):
-            img, sat = render_bscan(
-                np.random.default_rng(bscan_seeds[j]),
-                surface_rows[j],
-                slope[j],
-                ablated[j],
-                rows=s.rows,
-                axial_spacing_mm=s.axial_spacing_mm,
-                lateral_spacing_mm=s.lateral_spacing_mm,
-                refractive_index=n,
-                attenuation_per_mm=tissue.attenuation_per_mm,
-                oct=oct_,
-                gain_db=gain_db,
-                reference_row=ref_row,
-                full_scale=full,
-                saturate=bool(sat_flags[j]),
-            )
+        for j, (img, sat) in enumerate(bscans()):
             if sat:
                 saturated[j] = sat
             yield img
@@ -394,27 +373,18 @@ def simulate_cavity(
         "summary": {k: (round(v_, 6) if isinstance(v_, float) else v_) for k, v_ in info.items()},
         "artifacts": {"reference_line_row": ref_row, "saturated_columns": saturated},
     }
-    meta = {
-        "format": "oct-bscan-stack",
-        "version": 1,
-        "lateral_spacing_mm": s.lateral_spacing_mm,
-        "axial_spacing_mm": s.axial_spacing_mm,
-        "bscan_spacing_mm": s.bscan_spacing_mm,
-        "origin_mm": [x0, y0, round(origin_z, 9)],
-        "refractive_index": n,
-        "images": [f"bscans/{j:04d}.png" for j in range(nb)],
-        "laser": {"incident_vector": [float(c) for c in v]},
-        "labels": {
-            "tissue": m.tissue.name,
-            "energy_J": energy,
-            "cavity_index": i,
-            "model": m.name,
-            "surface": surface,
-            "family": fam.name,
-            "source": "cavityplan.simulate",
-            "seed": seed,
-        },
+    labels = {
+        "tissue": m.tissue.name,
+        "energy_J": energy,
+        "cavity_index": i,
+        "model": m.name,
+        "surface": surface,
+        "family": fam.name,
+        "source": "cavityplan.simulate",
+        "seed": seed,
     }
+    images = [f"bscans/{j:04d}.png" for j in range(nb)]
+    meta = scan_header(s, [x0, y0, round(origin_z, 9)], n, images, laser={"incident_vector": [float(c) for c in v]}, labels=labels)
     return SimulatedCavity(m, i, truth, meta, s, info, render)
 
 
@@ -504,13 +474,9 @@ def _prepare_output(out: Path, overwrite: bool) -> None:
     if prepare_output_dir(out, overwrite, replaces="a simulated dataset"):
         return
     manifest = out / "dataset.json"
-    try:
-        obj = json.loads(manifest.read_text(encoding="utf-8"))
-        gen = obj.get("generator", {})
-        ok = obj.get("format") == "cavity-dataset" and gen.get("name") == "cavityplan.simulate"
-    except (OSError, ValueError, AttributeError, RecursionError):
-        ok = False
-    if not ok:
+    obj = read_marker(manifest) or {}
+    gen = obj.get("generator")
+    if obj.get("format") != "cavity-dataset" or not isinstance(gen, dict) or gen.get("name") != "cavityplan.simulate":
         raise FileExistsError(
             f"{out}: is not empty and holds no dataset.json written by the simulator; refusing to overwrite it even with overwrite=True"
         )

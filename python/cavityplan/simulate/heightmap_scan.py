@@ -22,7 +22,7 @@ import numpy as np
 from .._files import remove_written
 from ..heightmap import load_height_map
 from .multishot import _check_seed, resolve_tissue
-from .render import OctSettings, render_bscan
+from .render import OctSettings, render_stack, scan_header
 
 __all__ = ["HeightMapScanSettings", "render_height_map_scan"]
 
@@ -175,12 +175,6 @@ def render_height_map_scan(
     if need > rows:
         raise ValueError(f"HeightMapScanSettings.rows: {rows} rows x {s.axial_spacing_mm} mm cannot hold the surface's relief (needs {int(math.ceil(need))})")
     surface_rows = (origin_z - Z) / s.axial_spacing_mm
-    oct_ = s.oct
-    gain_db = float(oct_.gain_rms_db * rr.standard_normal())
-    ref_row = float(rr.uniform(8, 0.35 * rows)) if rr.random() < oct_.reference_line_rate else None
-    sat_flags = rr.random(nb) < oct_.saturated_column_rate
-    seeds = ss.spawn(nb)
-    full = 65535 if s.bit_depth == 16 else 255
     out = Path(out_dir)
     inputs = [Path(p.source) for p in (hm, ref) if p is not None and Path(p.source).exists()]
     _prepare(out, overwrite, inputs)
@@ -189,36 +183,12 @@ def render_height_map_scan(
     params = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
     from tqdm import tqdm
 
-    for j in tqdm(range(nb), desc="rendering B-scans", unit="B-scan", disable=not progress):
-        img, _ = render_bscan(
-            np.random.default_rng(seeds[j]),
-            surface_rows[j],
-            slope[j],
-            ablated[j],
-            rows=rows,
-            axial_spacing_mm=s.axial_spacing_mm,
-            lateral_spacing_mm=s.lateral_spacing_mm,
-            refractive_index=n,
-            attenuation_per_mm=tis.attenuation_per_mm,
-            oct=oct_,
-            gain_db=gain_db,
-            reference_row=ref_row,
-            full_scale=full,
-            saturate=bool(sat_flags[j]),
-        )
+    _, bscans = render_stack(rr, ss, surface_rows, slope, ablated, rows=rows, scan=s, tissue=tis)
+    for j, (img, _) in enumerate(tqdm(bscans(), total=nb, desc="rendering B-scans", unit="B-scan", disable=not progress)):
         if not cv2.imwrite(str(out / images[j]), img, params):
             raise OSError(f"{out / images[j]}: could not write")
-    meta = {
-        "format": "oct-bscan-stack",
-        "version": 1,
-        "lateral_spacing_mm": s.lateral_spacing_mm,
-        "axial_spacing_mm": s.axial_spacing_mm,
-        "bscan_spacing_mm": s.bscan_spacing_mm,
-        "origin_mm": [float(x0), float(y0), round(origin_z, 9)],
-        "refractive_index": n,
-        "images": images,
-        "labels": {"tissue": tis.name, "source": SOURCE, "seed": seed, "surface": hm.source},
-    }
+    labels = {"tissue": tis.name, "source": SOURCE, "seed": seed, "surface": hm.source}
+    meta = scan_header(s, [float(x0), float(y0), round(origin_z, 9)], n, images, labels=labels)
     np.savez_compressed(out / TRUTH_SURFACE_FILE, x=xs, y=ys, z=Z)
     (out / "scan.json").write_text(json.dumps(meta, indent=2) + "\n")
     render_height_map_scan.last_run = {"seconds": time.perf_counter() - t0, "columns": cols, "bscans": nb, "rows": rows}

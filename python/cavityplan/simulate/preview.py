@@ -34,47 +34,51 @@ def write_previews(folder, models, results: dict) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = []
+
+    def panels(n, width, height):
+        ncol = min(3, n)
+        nrow = (n + ncol - 1) // ncol
+        return plt.subplots(nrow, ncol, figsize=(width * ncol, height * nrow), squeeze=False, layout="constrained")
+
+    def label(ax, title, ylabel):
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel("x (mm)", fontsize=7)
+        ax.set_ylabel(ylabel, fontsize=7)
+        ax.tick_params(labelsize=6)
+
+    def hide_unused(axes, n):
+        for ax in axes.ravel()[n:]:
+            ax.axis("off")
+
+    def save(fig, title, path):
+        fig.suptitle(title, fontsize=10)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+
     for name in models:
         items = sorted((k[1], v) for k, v in results.items() if k[0] == name)
         if not items:
             continue
         n = len(items)
-        ncol = min(3, n)
-        nrow = (n + ncol - 1) // ncol
-        fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.2 * nrow), squeeze=False, layout="constrained")
+        fig, axes = panels(n, 4.6, 3.2)
         for ax, (i, info) in zip(axes.ravel(), items):
             img = info["bscan"].astype(np.float32)
             full = 65535.0 if info["bscan"].dtype == np.uint16 else 255.0
             lat, ax_dz = info["spacing"]
             ext = (0.0, img.shape[1] * lat, img.shape[0] * ax_dz, 0.0)
             ax.imshow(img / full, cmap="gray", vmin=0.0, vmax=1.0, extent=ext, interpolation="antialiased")
-            ax.set_title(f"cavity {i}: tilt {info['tilt_deg']:.0f} deg, depth {info['max_depth_mm']:.2f} mm", fontsize=8)
-            ax.set_xlabel("x (mm)", fontsize=7)
-            ax.set_ylabel("optical depth (mm)", fontsize=7)
-            ax.tick_params(labelsize=6)
-        for ax in axes.ravel()[n:]:
-            ax.axis("off")
-        fig.suptitle(f"{name}: central B-scans (16-bit, log-compressed)", fontsize=10)
-        p = folder / f"{name}-bscans.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+            label(ax, f"cavity {i}: tilt {info['tilt_deg']:.0f} deg, depth {info['max_depth_mm']:.2f} mm", "optical depth (mm)")
+        hide_unused(axes, n)
+        save(fig, f"{name}: central B-scans (16-bit, log-compressed)", folder / f"{name}-bscans.png")
 
-        fig, axes = plt.subplots(nrow, ncol, figsize=(3.8 * ncol, 3.4 * nrow), squeeze=False, layout="constrained")
+        fig, axes = panels(n, 3.8, 3.4)
         vmax = max(float(info["depth_map"].max()) for _, info in items)
         for ax, (i, info) in zip(axes.ravel(), items):
             x0, x1, y0, y1 = info["extent"]
             im = ax.imshow(info["depth_map"], origin="lower", extent=(x0, x1, y0, y1), cmap="viridis", vmin=-0.05 * vmax, vmax=vmax)
-            ax.set_title(f"cavity {i}: max {info['max_depth_mm']:.2f} mm, D {info['diameter_mm']:.2f} mm", fontsize=8)
-            ax.set_xlabel("x (mm)", fontsize=7)
-            ax.set_ylabel("y (mm)", fontsize=7)
-            ax.tick_params(labelsize=6)
-        for ax in axes.ravel()[n:]:
-            ax.axis("off")
+            label(ax, f"cavity {i}: max {info['max_depth_mm']:.2f} mm, D {info['diameter_mm']:.2f} mm", "y (mm)")
+        hide_unused(axes, n)
         fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8, label="depth of cut along v_c (mm)")
-        fig.suptitle(f"{name}: true depth of cut (negative: recast rim)", fontsize=10)
-        p = folder / f"{name}-depth.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        save(fig, f"{name}: true depth of cut (negative: recast rim)", folder / f"{name}-depth.png")
     return written

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["OctSettings", "render_bscan", "speckle"]
+__all__ = ["OctSettings", "render_bscan", "render_stack", "scan_header", "speckle"]
 
 
 @dataclass(frozen=True)
@@ -185,3 +185,77 @@ def render_bscan(
     np.clip(v, 0, full_scale, out=v)
     dtype = np.uint16 if full_scale > 255 else np.uint8
     return np.rint(v).astype(dtype), saturated
+
+
+def render_stack(rng: np.random.Generator, seeds: np.random.SeedSequence, surface_rows, slope, ablated, *, rows: int, scan, tissue):
+    """The B-scans of one volume, with the artefacts the volume shares.
+
+    Draws now, from ``rng`` and in this order, the volume's gain (``scan.oct.gain_rms_db``),
+    whether it has a reference-reflection line and its row, and which B-scans have a saturated
+    column group; each B-scan's speckle and noise come from its own child of ``seeds``.
+
+    Parameters
+    ----------
+    surface_rows, slope, ablated : ndarray, shape (n_bscans, cols)
+        Per B-scan, as :func:`render_bscan` takes them.
+    rows : int
+        Rows of every B-scan.
+    scan : ScanSettings or HeightMapScanSettings
+        Its ``axial_spacing_mm``, ``lateral_spacing_mm``, ``oct`` (:class:`OctSettings`) and
+        ``bit_depth`` (8 or 16).
+    tissue : Tissue
+        Its ``group_index`` (the refractive index of the image) and ``attenuation_per_mm``.
+
+    Returns
+    -------
+    reference_row : float or None
+        The reference line's row, if the volume has one.
+    bscans : callable
+        ``bscans()`` yields :func:`render_bscan` of each B-scan in turn (image, saturated
+        columns), rendered as it is consumed; every call renders the same images again.
+    """
+    nb = len(surface_rows)
+    oct = scan.oct
+    gain_db = float(oct.gain_rms_db * rng.standard_normal())
+    reference_row = float(rng.uniform(8, 0.35 * rows)) if rng.random() < oct.reference_line_rate else None
+    saturate = rng.random(nb) < oct.saturated_column_rate
+    children = seeds.spawn(nb)
+    full = 65535 if scan.bit_depth == 16 else 255
+
+    def bscans():
+        for j in range(nb):
+            yield render_bscan(
+                np.random.default_rng(children[j]),
+                surface_rows[j],
+                slope[j],
+                ablated[j],
+                rows=rows,
+                axial_spacing_mm=scan.axial_spacing_mm,
+                lateral_spacing_mm=scan.lateral_spacing_mm,
+                refractive_index=tissue.group_index,
+                attenuation_per_mm=tissue.attenuation_per_mm,
+                oct=oct,
+                gain_db=gain_db,
+                reference_row=reference_row,
+                full_scale=full,
+                saturate=bool(saturate[j]),
+            )
+
+    return reference_row, bscans
+
+
+def scan_header(scan, origin_mm, refractive_index: float, images: list[str], **fields) -> dict:
+    """The scan.json of a rendered volume (``shared/spec/oct-scan-format.md``): its format,
+    ``scan``'s three spacings, ``origin_mm``, the refractive index and the image names, then
+    ``fields`` (``laser``, ``labels``) in the order given."""
+    return {
+        "format": "oct-bscan-stack",
+        "version": 1,
+        "lateral_spacing_mm": scan.lateral_spacing_mm,
+        "axial_spacing_mm": scan.axial_spacing_mm,
+        "bscan_spacing_mm": scan.bscan_spacing_mm,
+        "origin_mm": list(origin_mm),
+        "refractive_index": refractive_index,
+        "images": images,
+        **fields,
+    }
