@@ -31,7 +31,8 @@ import time  # noqa: E402
 import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
-from bench_kinematics import numpy_fk_jac  # noqa: E402  (same folder: run as a script)
+from bench_boundary import numpy_fk  # noqa: E402  (same folder: run as a script)
+from bench_kinematics import numpy_fk_jac  # noqa: E402
 from scipy.optimize import least_squares, minimize  # noqa: E402
 
 import cavityplan  # noqa: E402
@@ -49,17 +50,8 @@ def np_fk_jac(model, pre, x):
 
 
 def np_fk(model, pre, x):
-    smin, smax = model.s_range
-    dmin, dmax = model.d_range
-    c, v = x[:3], x[3:]
-    a = pre - c
-    t = (a @ v) / (v @ v)
-    e = a - t[:, None] * v
-    s = np.sqrt(np.einsum("ij,ij->i", e, e))
-    xs = (s - smin) * (2.0 / (smax - smin)) - 1.0
-    th = np.tanh(np.multiply.outer(xs, model.w1) + model.b1)
-    d = ((th @ model.w2 + model.b2) + 1.0) * 0.5 * (dmax - dmin) + dmin
-    return pre + d[:, None] * v
+    """Vectorised numpy FK alone (peer side): the boundary bench's numpy FK at X = (p_c, v_c)."""
+    return numpy_fk(model, pre, x[:3], x[3:])[0]
 
 
 def solve_lm(model, pre, tg, x0):

@@ -245,13 +245,17 @@ def _shift_down(img, b, rng):
     return _keep(_u8(np.vstack([pad, img])), b + 200)
 
 
+def _resize(img, f, axis):
+    """``img`` resampled by the factor ``f`` along ``axis`` (0: rows, 1: columns); area averaging when shrinking."""
+    r, c = img.shape
+    size = (c, int(round(r * f))) if axis == 0 else (int(round(c * f)), r)
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+
+
 def _resample_cols(f):
     def g(img, b, rng):
-        r, c = img.shape
-        nc = int(round(c * f))
-        interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
-        out = cv2.resize(img, (nc, r), interpolation=interp)
-        src = (np.arange(nc) + 0.5) / f - 0.5  # original column of each new column centre
+        out = _resize(img, f, axis=1)
+        src = (np.arange(out.shape[1]) + 0.5) / f - 0.5  # original column of each new column centre
         ok = np.isfinite(b)
         bt = np.interp(src, np.nonzero(ok)[0], b[ok])
         return _keep(_u8(out), bt)
@@ -261,11 +265,7 @@ def _resample_cols(f):
 
 def _resample_rows(f):
     def g(img, b, rng):
-        r, c = img.shape
-        nr = int(round(r * f))
-        interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
-        out = cv2.resize(img, (c, nr), interpolation=interp)
-        return _keep(_u8(out), (b + 0.5) * f - 0.5, row_scale=f)
+        return _keep(_u8(_resize(img, f, axis=0)), (b + 0.5) * f - 0.5, row_scale=f)
 
     return g
 
