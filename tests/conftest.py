@@ -27,3 +27,22 @@ def random_model(rng, hidden=1):
         [0.0, float(rng.uniform(0.8, 1.6))],
         [0.0, float(rng.uniform(0.3, 1.0))],
     )
+
+
+def central_differences(pts, c, v, model, h=1e-6, **kwargs):
+    """Central differences of ``predict_cavity`` in each coordinate j of X = (p_c, v_c).
+
+    Yields ``(j, fd, qp, qm)``: ``fd`` (M, 3) = (q(X + h e_j) - q(X - h e_j)) / 2h, and the two
+    predicted cavities (their ``depth`` tells where a kink makes the difference one-sided).
+    ``kwargs`` go to ``predict_cavity`` (e.g. ``normals``).
+    """
+    from cavityplan import predict_cavity
+
+    x = np.concatenate([np.asarray(c, float), np.asarray(v, float)])
+    for j in range(6):
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        qp = predict_cavity(pts, xp[:3], xp[3:], model, **kwargs)
+        qm = predict_cavity(pts, xm[:3], xm[3:], model, **kwargs)
+        yield j, (qp.points - qm.points) / (2 * h), qp, qm

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import central_differences
 
 import cavityplan
 from cavityplan import DepthModel
@@ -123,16 +124,8 @@ def test_fk_with_normals_reduces_to_flat_and_matches_reference():
     np.testing.assert_array_equal(one, predict_cavity(pts, c, v, m, normals=np.tile([0.2, 0.1, 1.0], (300, 1))).depth)
     # Jacobian against central differences (away from the gate's kinks)
     jac = cavity_jacobian(pts, c, v, m, normals=n)
-    x = np.concatenate([c, v])
-    h = 1e-6
-    for k in range(6):
-        xp, xm = x.copy(), x.copy()
-        xp[k] += h
-        xm[k] -= h
-        qp = predict_cavity(pts, xp[:3], xp[3:], m, normals=n)
-        qm = predict_cavity(pts, xm[:3], xm[3:], m, normals=n)
+    for k, fd, qp, qm in central_differences(pts, c, v, m, normals=n):
         ok = (np.abs(qp.depth) > 1e-5) & (np.abs(qm.depth) > 1e-5)
-        fd = (qp.points - qm.points) / (2 * h)
         np.testing.assert_allclose(fd[ok], jac[ok, :, k], rtol=1e-6, atol=1e-6)
     # normal equations from the same Jacobian
     tg = pts + rng.normal(0, 0.01, pts.shape)

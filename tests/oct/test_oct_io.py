@@ -138,12 +138,16 @@ def test_bad_fields_name_file_and_field(scan_dir, field, value, words):
     assert "scan" in msg  # names the file
 
 
-def test_missing_and_malformed_json(tmp_path, scan_dir):
-    with pytest.raises(ScanFormatError, match="scan folder not found"):
-        read_scan(tmp_path / "nope")
+@pytest.mark.parametrize(("reader", "kind"), [(read_scan, "scan"), (read_dataset, "dataset")])
+def test_missing_folder_and_manifest(tmp_path, reader, kind):
+    with pytest.raises(ScanFormatError, match=f"{kind} folder not found"):
+        reader(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ScanFormatError, match=r"scan\.json: file not found"):
-        read_scan(tmp_path / "empty")
+    with pytest.raises(ScanFormatError, match=rf"{kind}\.json: file not found"):
+        reader(tmp_path / "empty")
+
+
+def test_malformed_json(scan_dir):
     (scan_dir / "scan.json").write_text('{"format": "oct-bscan-stack",')
     with pytest.raises(ScanFormatError, match=r"scan\.json: invalid JSON at line 1"):
         read_scan(scan_dir)
@@ -306,12 +310,7 @@ def test_bad_dataset(tmp_path, rng, mutate, words):
         read_dataset(root)
 
 
-def test_dataset_missing_manifest_and_scan_json(tmp_path, rng):
-    with pytest.raises(ScanFormatError, match="dataset folder not found"):
-        read_dataset(tmp_path / "nope")
-    (tmp_path / "e").mkdir()
-    with pytest.raises(ScanFormatError, match=r"dataset\.json: file not found"):
-        read_dataset(tmp_path / "e")
+def test_dataset_missing_scan_json(tmp_path, rng):
     root = _dataset(tmp_path, rng)
     (root / "agar-1.5-mid" / "cavity-2" / "scan.json").unlink()
     with pytest.raises(ScanFormatError, match=r"cavity-2/scan\.json: file not found"):

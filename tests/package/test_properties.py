@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import central_differences
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -135,6 +136,16 @@ json_values = st.recursive(
 )
 
 
+def _write_json(path, obj) -> bool:
+    """Writes ``obj`` as JSON to ``path``; False when it has no JSON text (the case is then vacuous)."""
+    try:
+        text = json.dumps(obj)
+    except (ValueError, OverflowError):
+        return False
+    path.write_text(text)
+    return True
+
+
 @prop(150)
 @given(field=st.sampled_from(["format", "version", "hidden", *ARGS, "absorption_length_mm", "fit_info"]), value=json_values)
 def test_model_file_with_any_field_value_loads_or_names_the_field(field, value):
@@ -195,13 +206,7 @@ def test_jacobian_and_normal_equations_against_central_differences(cfg, p):
     s = np.linalg.norm(a - np.outer(a @ v / (v @ v), v), axis=1)
     assume(np.all(s > 1e-3))  # f(s) is not differentiable on the axis
     jac = cavity_jacobian(pts, c, v, m)
-    x = np.concatenate([c, v])
-    h = 1e-6
-    for j in range(6):
-        xp, xm = x.copy(), x.copy()
-        xp[j] += h
-        xm[j] -= h
-        fd = (predict_cavity(pts, xp[:3], xp[3:], m).points - predict_cavity(pts, xm[:3], xm[3:], m).points) / (2 * h)
+    for j, fd, _, _ in central_differences(pts, c, v, m):
         np.testing.assert_allclose(jac[:, :, j], fd, rtol=1e-5, atol=1e-6)
     targets = pts + 0.1
     jtj, jtr, cost = normal_equations(pts, targets, c, v, m)
@@ -451,9 +456,7 @@ def test_scan_json_with_any_field_value_reads_or_names_the_problem(scan_dir, fie
         shutil.copytree(scan_dir, d)
         meta = json.loads((d / "scan.json").read_text())
         meta[field] = value
-        try:
-            (d / "scan.json").write_text(json.dumps(meta))
-        except (ValueError, OverflowError):
+        if not _write_json(d / "scan.json", meta):
             return
         try:
             s = read_scan(d)
@@ -489,9 +492,7 @@ def test_truth_json_with_any_field_value_reads_or_names_it(path, value):
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         np.save(d / "d.npy", np.zeros((3, 3)))
-        try:
-            (d / "truth.json").write_text(json.dumps(truth))
-        except (ValueError, OverflowError):
+        if not _write_json(d / "truth.json", truth):
             return
         try:
             tr = read_truth(d)
@@ -536,9 +537,7 @@ def test_dataset_json_with_any_cavity_field_reads_or_names_it(scan_dir, field, v
         shutil.copytree(scan_dir, root / "m" / "c1")
         c = {"path": "m/c1", "model": "m", "tissue": "agar", "energy_J": 1.0, "index": 1}
         c[field] = value
-        try:
-            (root / "dataset.json").write_text(json.dumps({"format": "cavity-dataset", "version": 1, "cavities": [c]}))
-        except (ValueError, OverflowError):
+        if not _write_json(root / "dataset.json", {"format": "cavity-dataset", "version": 1, "cavities": [c]}):
             return
         try:
             ds = read_dataset(root)
