@@ -398,3 +398,35 @@ def test_study_lists_and_runs_by_name(capsys):
     with pytest.raises(SystemExit) as e:
         main(["study", "table2", "--help"])
     assert e.value.code == 0 and "cavityplan study table2" in capsys.readouterr().out
+
+
+def test_demo_predicts_the_built_in_cavity(capsys):
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    model = DepthModel([-2.5], [0.3], [1.1], 0.05, [0.0, 1.5], [0.0, 0.8])
+    # the demo's patch and beam: the deepest point of a 61 x 61 grid over [-1.5, 1.5] mm under a 20 deg beam
+    g = np.linspace(-1.5, 1.5, 61)
+    xx, yy = np.meshgrid(g, g)
+    pre = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)])
+    v = np.array([0.0, np.sin(np.radians(20.0)), -np.cos(np.radians(20.0))])
+    _, d, _ = fk_ref(model.params(), pre, [0.0, 0.0, 0.0], v)
+    assert f"points: 3721, max depth {d.max():.4f} mm, jacobian (3721, 3, 6)" in out
+
+
+def test_every_subcommand_has_a_worked_example():
+    """docs/cli.md's table lists every subcommand, and each page it names shows the command run."""
+    import argparse
+    import re
+
+    from cavityplan.cli import build_parser
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    rows = dict(re.findall(r"^\| `([a-z0-9-]+)` \| [^|]+ \| (.+) \|$", (docs / "cli.md").read_text(), re.M))
+    assert set(rows) == set(sub.choices), set(rows) ^ set(sub.choices)
+    for name, where in rows.items():
+        pages = {"cli.md" if target.startswith("#") else target.split("#")[0] for target in re.findall(r"\]\(([^)]+)\)", where)}
+        assert pages, name
+        for page in pages:
+            text = (docs / page).read_text()
+            assert re.search(rf"cavityplan {re.escape(name)}(?![a-z-])", text), f"{page} shows no `cavityplan {name}` run"
