@@ -16,6 +16,24 @@ def rng():
     return np.random.default_rng(20230502)
 
 
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    """A small synthetic scan folder (6 B-scans of 80 x 48 pixels, seed 3, beam 15 deg off vertical)."""
+    from cavityplan.oct import write_scan
+    from cavityplan.simulate.synthetic import synthetic_stack
+
+    d = synthetic_stack(n_bscans=6, rows=80, cols=48, seed=3)
+    return write_scan(tmp_path_factory.mktemp("scan") / "scan", d["images"], incident_vector=(0.0, 0.259, -0.966), **d["meta"])
+
+
+@pytest.fixture(scope="module")
+def real():
+    """The real OCT B-scans with their manual boundaries (``load_real``); use with ``needs_real``."""
+    from cavityplan.experiments.oct_robustness import load_real
+
+    return load_real(REAL_OCT)
+
+
 def random_model(rng, hidden=1):
     import cavityplan
 

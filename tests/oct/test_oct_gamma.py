@@ -9,9 +9,9 @@ detector"): with ``gamma="auto"`` gamma 0.5 / gamma 2 / fall-off 15 dB measured 
 import cv2
 import numpy as np
 import pytest
-from conftest import REAL_OCT, needs_real
+from conftest import needs_real
 
-from cavityplan.experiments.oct_robustness import case_seed, load_real, perturb, score_case
+from cavityplan.experiments.oct_robustness import case_seed, perturb, score_case
 from cavityplan.oct.surface import (
     GAMMA_RANGE,
     RobustOptions,
@@ -71,11 +71,6 @@ def test_gamma_option_is_validated():
     for bad in (0.0, -1.0, float("nan"), "2", None):
         with pytest.raises(ValueError, match="gamma"):
             RobustOptions(gamma=bad)
-
-
-@pytest.fixture(scope="module")
-def real():
-    return load_real(REAL_OCT)
 
 
 @needs_real

@@ -20,7 +20,6 @@ from cavityplan.experiments.oct_robustness import (
     PERTURBATIONS,
     SYNTHETIC,
     case_seed,
-    load_real,
     perturb,
     score_case,
     synthetic_case,
@@ -37,11 +36,6 @@ KNOWN_FAILURES = {
     "fall-off 15 dB",
     "rows x2",
 }
-
-
-@pytest.fixture(scope="module")
-def real():
-    return load_real(REAL_OCT)
 
 
 def _param(name):

@@ -13,16 +13,9 @@ import pytest
 import cavityplan
 from cavityplan import _files
 from cavityplan.cli import build_parser, main
-from cavityplan.oct import ScanFormatError, read_dataset, read_scan, reconstruct, write_scan
-from cavityplan.simulate.synthetic import synthetic_stack
+from cavityplan.oct import ScanFormatError, read_dataset, read_scan, reconstruct
 
 HOSTILE_NAMES = ["..", ".", "", "  ", "../x", "a/b", "a\\b", "/etc/passwd", "x\x00y", " lead", "tab\t", 3, None]
-
-
-@pytest.fixture(scope="module")
-def scan(tmp_path_factory):
-    d = synthetic_stack(n_bscans=6, rows=80, cols=48, seed=3)
-    return write_scan(tmp_path_factory.mktemp("h") / "scan", d["images"], incident_vector=(0.0, 0.259, -0.966), **d["meta"])
 
 
 # ----------------------------------------------------------------------------- class 2: names from files

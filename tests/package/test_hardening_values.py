@@ -14,7 +14,7 @@ import pytest
 
 import cavityplan
 from cavityplan import DepthModel, GridDepth, laser_plane, normal_equations, predict_cavity
-from cavityplan.oct import read_scan, reconstruct, write_scan
+from cavityplan.oct import read_scan, reconstruct
 from cavityplan.oct.surface import detect_surface, detect_surfaces
 from cavityplan.simulate.synthetic import synthetic_stack
 
@@ -122,12 +122,6 @@ def test_any_memory_layout_of_a_bscan():
 
 
 # ----------------------------------------------------------------------------- class 8
-
-
-@pytest.fixture(scope="module")
-def scan(tmp_path_factory):
-    d = synthetic_stack(n_bscans=6, rows=80, cols=48, seed=3)
-    return write_scan(tmp_path_factory.mktemp("v") / "scan", d["images"], incident_vector=(0.0, 0.259, -0.966), **d["meta"])
 
 
 @pytest.mark.parametrize(
