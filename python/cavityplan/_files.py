@@ -27,6 +27,7 @@ __all__ = [
     "check_outputs",
     "prepare_output_dir",
     "read_marker",
+    "replace_previous_run",
     "remove_outputs",
     "remove_written",
     "safe_name",
@@ -246,6 +247,33 @@ def remove_outputs(out, names) -> None:
             shutil.rmtree(p)
         elif p.exists():
             p.unlink()
+
+
+def replace_previous_run(out, overwrite: bool, *, manifest: str, fmt: str, generator: str, replaces: str, legacy=None) -> None:
+    """Readies ``out`` for a tool that records every file it writes in a manifest.
+
+    New or empty: created (:func:`prepare_output_dir`). Otherwise, with ``overwrite``, the
+    folder must hold ``manifest`` of format ``fmt`` written by ``generator`` (its
+    ``generator.name``); the files it lists in ``generator.files`` are removed (then folders
+    left empty, :func:`remove_written`) and the manifest last: a user's own files beside them
+    stay. ``legacy(obj)`` gives the file list of a manifest from before ``generator.files``.
+    Anything else is a FileExistsError naming the folder or the manifest.
+    """
+    out = Path(out)
+    if prepare_output_dir(out, overwrite, replaces=replaces):
+        return
+    path = out / manifest
+    obj = read_marker(path) or {}
+    gen = obj.get("generator")
+    if obj.get("format") != fmt or not isinstance(gen, dict) or gen.get("name") != generator:
+        raise FileExistsError(f"{out}: is not empty and holds no {manifest} written by {generator}; refusing to overwrite it even with overwrite=True")
+    files = gen.get("files")
+    if files is None and legacy is not None:
+        files = legacy(obj)
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        raise FileExistsError(f"{path}: generator.files: expected a list of relative file names; refusing to overwrite")
+    remove_written(out, files, field="generator.files", source=path)
+    path.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -27,9 +27,8 @@ import numpy as np
 from .._files import (
     atomic_write,
     check_outputs,
-    prepare_output_dir,
-    read_marker,
     remove_written,
+    replace_previous_run,
     safe_name,
     safe_relpath,
 )
@@ -471,24 +470,15 @@ def _legacy_files(out: Path, obj: dict, manifest: Path) -> list[str]:
 
 
 def _prepare_output(out: Path, overwrite: bool) -> None:
-    if prepare_output_dir(out, overwrite, replaces="a simulated dataset"):
-        return
-    manifest = out / "dataset.json"
-    obj = read_marker(manifest) or {}
-    gen = obj.get("generator")
-    if obj.get("format") != "cavity-dataset" or not isinstance(gen, dict) or gen.get("name") != "cavityplan.simulate":
-        raise FileExistsError(
-            f"{out}: is not empty and holds no dataset.json written by the simulator; refusing to overwrite it even with overwrite=True"
-        )
-    files = gen.get("files")
-    if files is None:
-        files = _legacy_files(out, obj, manifest)
-    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
-        raise FileExistsError(f"{manifest}: generator.files: expected a list of relative file names; refusing to overwrite")
-    # Remove only what the previous run wrote (its recorded files; folders only once empty):
-    # a user's own files beside them stay.
-    remove_written(out, files, field="generator.files", source=manifest)
-    manifest.unlink(missing_ok=True)
+    replace_previous_run(
+        out,
+        overwrite,
+        manifest="dataset.json",
+        fmt="cavity-dataset",
+        generator="cavityplan.simulate",
+        replaces="a simulated dataset",
+        legacy=lambda obj: _legacy_files(out, obj, out / "dataset.json"),
+    )
 
 
 def _task(args):

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .._files import atomic_write, check_outputs, prepare_output_dir, remove_written
+from .._files import atomic_write, check_outputs, replace_previous_run
 from ..heightmap import HeightMap
 from .dataset import MODELS
 from .multishot import _check_seed
@@ -293,25 +293,11 @@ def _figure(path: Path, case: dict) -> None:
 
 
 def _prepare(out: Path, overwrite: bool) -> None:
-    if prepare_output_dir(out, overwrite, replaces="a set of cases"):
-        return
-    manifest = out / "cases.json"
-    try:
-        obj = json.loads(manifest.read_text(encoding="utf-8"))
-        ok = obj.get("format") == SET_FORMAT and obj.get("generator", {}).get("name") == GENERATOR
-    except (OSError, ValueError, AttributeError, RecursionError):
-        ok = False
-    if not ok:
-        raise FileExistsError(f"{out}: is not empty and holds no cases.json written by the case generator; refusing to overwrite it even with overwrite=True")
-    # Remove only the files the previous run recorded (folders only once empty): a user's own
-    # files beside them stay. A manifest from before generator.files: the generator's own names.
-    files = obj.get("generator", {}).get("files")
-    if files is None:
-        files = [f"{c.get('path')}/{f}" for c in obj.get("cases", []) if isinstance(c, dict) for f in CASE_FILES]
-    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
-        raise FileExistsError(f"{manifest}: generator.files: expected a list of relative file names; refusing to overwrite")
-    remove_written(out, files, field="generator.files", source=manifest)
-    manifest.unlink(missing_ok=True)
+    # A manifest from before generator.files: the generator's own names in each case folder.
+    def legacy(obj):
+        return [f"{c.get('path')}/{f}" for c in obj.get("cases", []) if isinstance(c, dict) for f in CASE_FILES]
+
+    replace_previous_run(out, overwrite, manifest="cases.json", fmt=SET_FORMAT, generator=GENERATOR, replaces="a set of cases", legacy=legacy)
 
 
 #: The files :func:`simulate_resection` writes into a case folder (floor.npz where the kind has one).
