@@ -12,7 +12,7 @@ def test_reproduce_refuses_a_non_empty_folder(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    with pytest.raises(FileExistsError, match="exists and is not empty; pass --overwrite"):
+    with pytest.raises(FileExistsError, match=r"exists and is not empty; pass overwrite=True \(--overwrite\) to replace a previous reproduce run"):
         reproduce(out, quick=True, progress=False)
     assert main(["reproduce", "--out", str(out), "--quick", "--no-progress"]) == 2
     assert "exists and is not empty" in capsys.readouterr().err
