@@ -25,6 +25,10 @@ __all__ = [
     "atomic_write",
     "check_not_inside",
     "check_outputs",
+    "prepare_output_dir",
+    "read_marker",
+    "replace_previous_run",
+    "remove_outputs",
     "remove_written",
     "safe_name",
     "safe_relpath",
@@ -211,6 +215,65 @@ def prepare_output_dir(out, overwrite: bool, *, replaces: str) -> bool:
     if not overwrite:
         raise FileExistsError(f"{out}: exists and is not empty; pass overwrite=True (--overwrite) to replace {replaces} there")
     return False
+
+
+def read_marker(path) -> dict | None:
+    """The JSON object a tool left at ``path`` to mark a folder as its own, or None.
+
+    None when the file is missing, unreadable, not JSON, nested too deeply or not a JSON object:
+    whatever it holds, it is not a marker the caller may trust to overwrite the folder.
+    """
+    import json
+
+    try:
+        obj = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def remove_outputs(out, names) -> None:
+    """Removes the top-level outputs ``names`` (the tool's own fixed file and folder names) from ``out``.
+
+    For a tool whose outputs are whole files and folders of fixed names; a tool that writes
+    beside a user's files records what it wrote and uses :func:`remove_written`.
+    """
+    import shutil
+
+    out = Path(out)
+    for name in names:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def replace_previous_run(out, overwrite: bool, *, manifest: str, fmt: str, generator: str, replaces: str, legacy=None) -> None:
+    """Readies ``out`` for a tool that records every file it writes in a manifest.
+
+    New or empty: created (:func:`prepare_output_dir`). Otherwise, with ``overwrite``, the
+    folder must hold ``manifest`` of format ``fmt`` written by ``generator`` (its
+    ``generator.name``); the files it lists in ``generator.files`` are removed (then folders
+    left empty, :func:`remove_written`) and the manifest last: a user's own files beside them
+    stay. ``legacy(obj)`` gives the file list of a manifest from before ``generator.files``.
+    Anything else is a FileExistsError naming the folder or the manifest.
+    """
+    out = Path(out)
+    if prepare_output_dir(out, overwrite, replaces=replaces):
+        return
+    path = out / manifest
+    obj = read_marker(path) or {}
+    gen = obj.get("generator")
+    if obj.get("format") != fmt or not isinstance(gen, dict) or gen.get("name") != generator:
+        raise FileExistsError(f"{out}: is not empty and holds no {manifest} written by {generator}; refusing to overwrite it even with overwrite=True")
+    files = gen.get("files")
+    if files is None and legacy is not None:
+        files = legacy(obj)
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        raise FileExistsError(f"{path}: generator.files: expected a list of relative file names; refusing to overwrite")
+    remove_written(out, files, field="generator.files", source=path)
+    path.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -36,6 +36,22 @@ pub fn dice(pre: &[f64], post: &[f64], target: &[f64]) -> f64 {
     2.0 * vo / (vr + vt)
 }
 
+/// The problem of cutting `target` out of `surface` with `models` and no floor.
+fn without_floor<'a>(
+    grid: Grid,
+    surface: &'a [f64],
+    target: &'a [f64],
+    models: Vec<&'a DepthNet>,
+) -> Problem<'a, DepthNet> {
+    Problem {
+        grid,
+        surface,
+        target,
+        floor: None,
+        models,
+    }
+}
+
 fn setup() -> (Grid, Vec<f64>) {
     let g = Grid::new(-1.5, -1.5, 0.025, 0.025, 121, 121).unwrap();
     let z = vec![0.1; g.len()];
@@ -66,13 +82,7 @@ fn recovers_a_target_made_by_the_model() {
     let reach = [reach_radius(&m0), reach_radius(&m1)];
     let tc = compose(&g, &z, &shots, &nets, &reach, Params::None, false).unwrap();
     let target = height_map(&g, &tc);
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: None,
-        models: vec![&m0, &m1],
-    };
+    let p = without_floor(g, &z, &target, vec![&m0, &m1]);
     let r = plan(&p, &Settings::default()).unwrap();
     let dc = dice(&z, &r.predicted, &target);
     eprintln!(
@@ -158,13 +168,7 @@ fn target_above_the_surface_gives_the_empty_plan() {
     let (g, z) = setup();
     let m0 = crater(0.15, 0.9);
     let target = vec![0.5; g.len()];
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: None,
-        models: vec![&m0],
-    };
+    let p = without_floor(g, &z, &target, vec![&m0]);
     let r = plan(&p, &Settings::default()).unwrap();
     assert!(r.shots.is_empty());
     assert_eq!(r.status, Status::NothingToRemove);
@@ -184,13 +188,7 @@ fn shot_limit_holds_and_is_reported() {
             }
         })
         .collect();
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: None,
-        models: vec![&m0],
-    };
+    let p = without_floor(g, &z, &target, vec![&m0]);
     let s = Settings {
         max_shots: 3,
         ..Settings::default()
@@ -203,22 +201,89 @@ fn shot_limit_holds_and_is_reported() {
 
 #[test]
 fn settings_are_validated_naming_the_field() {
+    let cases = [
+        (
+            Settings {
+                max_tilt_deg: 70.0,
+                ..Settings::default()
+            },
+            "max_tilt_deg",
+        ),
+        (
+            Settings {
+                floor_margin: f64::NAN,
+                ..Settings::default()
+            },
+            "floor_margin_mm",
+        ),
+    ];
+    for (s, field) in cases {
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.starts_with(field), "{field}: {e}");
+    }
+}
+
+#[test]
+fn floor_guard_keeps_the_flat_depth_bound_at_the_floor_nodes() {
+    // A slope-term model under a floor: the plan must keep floor + margin also when its shots
+    // are composed with the flat depth f(s) (the guard, evaluated at the floor nodes only).
+    let (g, z) = setup();
+    let slope = crater(0.15, 0.9).with_absorption_length(0.12).unwrap();
+    let flat = crater(0.15, 0.9);
+    let mut target = vec![f64::NAN; g.len()];
+    let mut floor = vec![f64::NAN; g.len()];
+    for i in 0..g.ny {
+        for j in 0..g.nx {
+            let (x, y) = (g.x(j), g.y(i));
+            if x.abs() < 0.7 && y.abs() < 0.6 {
+                target[i * g.nx + j] = 0.1 - 0.35;
+            }
+            if x.abs() < 0.15 {
+                floor[i * g.nx + j] = 0.1 - 0.2;
+            }
+        }
+    }
+    let margin = 0.02;
+    let p = Problem {
+        grid: g,
+        surface: &z,
+        target: &target,
+        floor: Some(&floor),
+        models: vec![&slope],
+    };
     let s = Settings {
-        max_tilt_deg: 70.0,
+        floor_margin: margin,
         ..Settings::default()
     };
-    assert!(s
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .starts_with("max_tilt_deg"));
-    let s = Settings {
-        floor_margin: f64::NAN,
-        ..Settings::default()
-    };
-    assert!(s
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .starts_with("floor_margin_mm"));
+    let r = plan(&p, &s).unwrap();
+    assert!(r.shots.len() >= 2, "{} shots: {}", r.shots.len(), r.message);
+    let shots: Vec<Shot> = r.shots.iter().map(|s| s.shot).collect();
+    let fc = compose(
+        &g,
+        &z,
+        &shots,
+        &[&flat],
+        &[reach_radius(&flat)],
+        Params::None,
+        false,
+    )
+    .unwrap();
+    let mut tight = f64::INFINITY;
+    for (k, p) in fc.points.iter().enumerate() {
+        if floor[k].is_finite() {
+            let slack = p[2] - (floor[k] + margin);
+            assert!(
+                slack >= -1e-9,
+                "node {k}: flat bound {} below floor + margin {}",
+                p[2],
+                floor[k] + margin
+            );
+            tight = tight.min(slack);
+        }
+    }
+    // the guard binds (the plan goes close to it), so the check is not vacuous
+    assert!(
+        tight < 0.05,
+        "closest approach of the flat bound to floor + margin: {tight} mm"
+    );
 }
