@@ -79,6 +79,85 @@ fn shape_str(shape: &[usize]) -> String {
     }
 }
 
+/// The shape of an (M, 3) array of rows, M >= 1, naming `arg`.
+pub fn rows_shape(arg: &str, sh: &[usize]) -> PyResult<()> {
+    if sh.len() != 2 || sh[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3), got {}",
+            shape_str(sh)
+        )));
+    }
+    if sh[0] == 0 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3) with M >= 1, got (0, 3)"
+        )));
+    }
+    Ok(())
+}
+
+/// The shape of an (N,) vector, naming `arg` and both sizes.
+pub fn vector_shape<const N: usize>(arg: &str, sh: &[usize]) -> PyResult<()> {
+    if sh.len() != 1 || sh[0] != N {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected ({N},), got {}",
+            shape_str(sh)
+        )));
+    }
+    Ok(())
+}
+
+/// N values, every one finite, naming `arg` and the first that is not.
+fn finite_array<'a, const N: usize>(
+    arg: &str,
+    values: impl Iterator<Item = &'a f64>,
+) -> PyResult<[f64; N]> {
+    let mut out = [0.0; N];
+    for (o, x) in out.iter_mut().zip(values) {
+        if !x.is_finite() {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: contains a non-finite value ({x})"
+            )));
+        }
+        *o = *x;
+    }
+    Ok(out)
+}
+
+/// A stack of images (n, rows, cols), naming `arg` and the dimensions it has.
+pub fn stack_shape(arg: &str, sh: &[usize]) -> PyResult<[usize; 3]> {
+    match sh {
+        [n, rows, cols] => Ok([*n, *rows, *cols]),
+        _ => Err(PyValueError::new_err(format!(
+            "{arg}: expected (n, rows, cols), got {} dimensions",
+            sh.len()
+        ))),
+    }
+}
+
+/// A per-image array of `len` values where `n` are needed, naming `arg` and both sizes.
+pub fn per_image_len(arg: &str, len: usize, n: usize) -> PyResult<()> {
+    if len != n {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected ({n},), got {len} values"
+        )));
+    }
+    Ok(())
+}
+
+/// The data of a C-contiguous array of `what` (as_slice() alone would also take a
+/// Fortran-ordered one), naming `arg`.
+pub fn c_order<'a, T: numpy::Element>(
+    arg: &str,
+    a: &'a PyReadonlyArrayDyn<'_, T>,
+    what: &str,
+) -> PyResult<&'a [T]> {
+    let err = || PyValueError::new_err(format!("{arg}: expected a C-contiguous {what} array"));
+    if !a.is_c_contiguous() {
+        return Err(err());
+    }
+    a.as_slice().map_err(|_| err())
+}
+
 /// An (M, 3) float64 array as rows (borrowed when C-contiguous); checks shape and
 /// finiteness, naming `arg`.
 pub fn points<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow<'a, [[f64; 3]]>> {
@@ -92,18 +171,7 @@ pub fn points<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow
 /// As with numpy's own kernels, which also drop the GIL, a caller that writes to the
 /// array from another thread during the call gets whatever values the core happened to read.
 pub fn rows<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow<'a, [[f64; 3]]>> {
-    let sh = a.shape();
-    if sh.len() != 2 || sh[1] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (M, 3), got {}",
-            shape_str(sh)
-        )));
-    }
-    if sh[0] == 0 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (M, 3) with M >= 1, got (0, 3)"
-        )));
-    }
+    rows_shape(arg, a.shape())?;
     // as_slice() also takes a Fortran-ordered array, whose flat order is not rows: ask for C.
     if a.is_c_contiguous() {
         if let Ok(flat) = a.as_slice() {
@@ -122,22 +190,8 @@ pub fn rows<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f64>) -> PyResult<Cow<'
 /// A float64 vector of fixed length N, finite, naming `arg`.
 pub fn vector<const N: usize>(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; N]> {
     let v = a.as_array();
-    if v.ndim() != 1 || v.len() != N {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected ({N},), got {}",
-            shape_str(v.shape())
-        )));
-    }
-    let mut out = [0.0; N];
-    for (o, x) in out.iter_mut().zip(v.iter()) {
-        if !x.is_finite() {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: contains a non-finite value ({x})"
-            )));
-        }
-        *o = *x;
-    }
-    Ok(out)
+    vector_shape::<N>(arg, v.shape())?;
+    finite_array(arg, v.iter())
 }
 
 /// A 1-D float64 array of any length (copied), finite, naming `arg`.
@@ -225,18 +279,7 @@ pub fn input<'py>(arg: &str, obj: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyA
 /// a caller that writes to the array from another thread during a call that released the GIL
 /// gets whatever values the core happened to read.
 pub fn rows_of<'a>(arg: &str, a: &'a Bound<'_, PyArrayDyn<f64>>) -> PyResult<Cow<'a, [[f64; 3]]>> {
-    let sh = a.shape();
-    if sh.len() != 2 || sh[1] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (M, 3), got {}",
-            shape_str(sh)
-        )));
-    }
-    if sh[0] == 0 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (M, 3) with M >= 1, got (0, 3)"
-        )));
-    }
+    rows_shape(arg, a.shape())?;
     if a.is_c_contiguous() {
         // SAFETY: see the function's docs (read only, no mutable borrow alive).
         if let Ok(flat) = unsafe { a.as_slice() } {
@@ -252,23 +295,8 @@ pub fn rows_of<'a>(arg: &str, a: &'a Bound<'_, PyArrayDyn<f64>>) -> PyResult<Cow
 
 /// [`vector`] of an [`input`] handle, read without numpy's borrow tracking (see [`rows_of`]).
 pub fn vector_of<const N: usize>(arg: &str, a: &Bound<'_, PyArrayDyn<f64>>) -> PyResult<[f64; N]> {
-    let sh = a.shape();
-    if sh.len() != 1 || sh[0] != N {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected ({N},), got {}",
-            shape_str(sh)
-        )));
-    }
+    vector_shape::<N>(arg, a.shape())?;
     // SAFETY: see rows_of; the view is dropped before this function returns.
     let v = unsafe { a.as_array() };
-    let mut out = [0.0; N];
-    for (o, x) in out.iter_mut().zip(v.iter()) {
-        if !x.is_finite() {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: contains a non-finite value ({x})"
-            )));
-        }
-        *o = *x;
-    }
-    Ok(out)
+    finite_array(arg, v.iter())
 }

@@ -102,11 +102,7 @@ impl PyDepthNet {
         py: Python<'py>,
         s: PyReadonlyArrayDyn<'py, f64>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-        guard(|| {
-            let a = s.as_array();
-            let out: ArrayD<f64> = a.mapv(|x| self.inner.value(x));
-            Ok(out.into_pyarray(py))
-        })
+        elementwise(py, &s, |x| self.inner.value(x))
     }
 
     /// df/ds elementwise, any shape.
@@ -115,14 +111,22 @@ impl PyDepthNet {
         py: Python<'py>,
         s: PyReadonlyArrayDyn<'py, f64>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-        guard(|| {
-            let a = s.as_array();
-            let out: ArrayD<f64> = a.mapv(|x| self.inner.derivative(x));
-            Ok(out.into_pyarray(py))
-        })
+        elementwise(py, &s, |x| self.inner.derivative(x))
     }
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyDepthNet>()
+}
+
+/// `f` of every element of `s`, in an array of the same shape.
+fn elementwise<'py>(
+    py: Python<'py>,
+    s: &PyReadonlyArrayDyn<'py, f64>,
+    f: impl Fn(f64) -> f64,
+) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+    guard(|| {
+        let out: ArrayD<f64> = s.as_array().mapv(f);
+        Ok(out.into_pyarray(py))
+    })
 }

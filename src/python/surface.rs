@@ -1,24 +1,11 @@
 //! Binding of [`crate::surface::min_cost_paths`].
 
-use super::convert::detached;
+use super::convert::{c_order, detached, per_image_len, stack_shape};
 use crate::surface::{min_cost_paths, surface_cost, CostImage, CostSettings, Prior};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-
-/// The data of a C-contiguous array (as_slice() alone would also take a Fortran-ordered one).
-fn c_order<'a, T: numpy::Element>(
-    arg: &str,
-    a: &'a PyReadonlyArrayDyn<'_, T>,
-    what: &str,
-) -> PyResult<&'a [T]> {
-    let err = || PyValueError::new_err(format!("{arg}: expected a C-contiguous {what} array"));
-    if !a.is_c_contiguous() {
-        return Err(err());
-    }
-    a.as_slice().map_err(|_| err())
-}
 
 fn contiguous<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f32>) -> PyResult<&'a [f32]> {
     c_order(arg, a, "float32")
@@ -36,13 +23,7 @@ fn surface_paths<'py>(
     prior_rows: f32,
     parallel: bool,
 ) -> PyResult<Bound<'py, PyArray2<i64>>> {
-    let sh = cost.as_array().shape().to_vec();
-    if sh.len() != 3 {
-        return Err(PyValueError::new_err(format!(
-            "cost: expected (n, rows, cols), got {} dimensions",
-            sh.len()
-        )));
-    }
+    let sh = stack_shape("cost", cost.shape())?;
     let c = contiguous("cost", &cost)?;
     let j = contiguous("jump_costs", &jump_costs)?;
     let p = match &prior {
@@ -59,7 +40,7 @@ fn surface_paths<'py>(
         }
         None => None,
     };
-    let shape = [sh[0], sh[1], sh[2]];
+    let shape = sh;
     let rows = detached(py, move || {
         let pr = p.map(|rows| Prior {
             rows,
@@ -90,14 +71,7 @@ fn surface_cost_stack<'py>(
     above_margin: usize,
     parallel: bool,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
-    let sh = images.as_array().shape().to_vec();
-    if sh.len() != 3 {
-        return Err(PyValueError::new_err(format!(
-            "images: expected (n, rows, cols), got {} dimensions",
-            sh.len()
-        )));
-    }
-    let (n, rows, cols) = (sh[0], sh[1], sh[2]);
+    let [n, rows, cols] = stack_shape("images", images.shape())?;
     let img = contiguous("images", &images)?;
     let thr = contiguous("bright_threshold", &bright_threshold)?;
     let fl = contiguous("floor", &floor)?;
@@ -107,11 +81,7 @@ fn surface_cost_stack<'py>(
         ("bright_threshold", thr.len()),
         ("floor", fl.len()),
     ] {
-        if len != n {
-            return Err(PyValueError::new_err(format!(
-                "{name}: expected ({n},), got {len} values"
-            )));
-        }
+        per_image_len(name, len, n)?;
     }
     if let Some(i) = pd.iter().position(|&p| p < 0) {
         return Err(PyValueError::new_err(format!(
