@@ -52,6 +52,52 @@ fn without_floor<'a>(
     }
 }
 
+/// Target and floor on `setup()`'s surface (z = 0.1): the target `depth` below it inside
+/// |x| < half[0], |y| < half[1], the floor `floor_depth` below it where `under(x)`; NaN elsewhere.
+fn pocket_over_floor(
+    g: &Grid,
+    half: [f64; 2],
+    depth: f64,
+    under: impl Fn(f64) -> bool,
+    floor_depth: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut target = vec![f64::NAN; g.len()];
+    let mut floor = vec![f64::NAN; g.len()];
+    for i in 0..g.ny {
+        for j in 0..g.nx {
+            let (x, y) = (g.x(j), g.y(i));
+            if x.abs() < half[0] && y.abs() < half[1] {
+                target[i * g.nx + j] = 0.1 - depth;
+            }
+            if under(x) {
+                floor[i * g.nx + j] = 0.1 - floor_depth;
+            }
+        }
+    }
+    (target, floor)
+}
+
+/// The plan of `target` with `models` keeping the surface above `floor` + `margin` (default
+/// settings otherwise).
+fn plan_above_floor(
+    grid: Grid,
+    surface: &[f64],
+    target: &[f64],
+    floor: &[f64],
+    models: Vec<&DepthNet>,
+    margin: f64,
+) -> PlanOutcome {
+    let p = Problem {
+        floor: Some(floor),
+        ..without_floor(grid, surface, target, models)
+    };
+    let s = Settings {
+        floor_margin: margin,
+        ..Settings::default()
+    };
+    plan(&p, &s).unwrap()
+}
+
 fn setup() -> (Grid, Vec<f64>) {
     let g = Grid::new(-1.5, -1.5, 0.025, 0.025, 121, 121).unwrap();
     let z = vec![0.1; g.len()];
@@ -106,32 +152,9 @@ fn never_crosses_the_floor_and_reports_what_is_below_it() {
     let (g, z) = setup();
     let m0 = crater(0.15, 0.9);
     // A 0.2 mm deep square pocket; a floor 0.08 mm below the surface over its left half.
-    let mut target = vec![f64::NAN; g.len()];
-    let mut floor = vec![f64::NAN; g.len()];
-    for i in 0..g.ny {
-        for j in 0..g.nx {
-            let (x, y) = (g.x(j), g.y(i));
-            if x.abs() < 0.6 && y.abs() < 0.6 {
-                target[i * g.nx + j] = 0.1 - 0.2;
-            }
-            if x < 0.0 {
-                floor[i * g.nx + j] = 0.1 - 0.08;
-            }
-        }
-    }
+    let (target, floor) = pocket_over_floor(&g, [0.6, 0.6], 0.2, |x| x < 0.0, 0.08);
     let margin = 0.01;
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: Some(&floor),
-        models: vec![&m0],
-    };
-    let s = Settings {
-        floor_margin: margin,
-        ..Settings::default()
-    };
-    let r = plan(&p, &s).unwrap();
+    let r = plan_above_floor(g, &z, &target, &floor, vec![&m0], margin);
     assert!(!r.shots.is_empty());
     let mut worst = f64::INFINITY;
     for i in 0..g.len() {
@@ -230,32 +253,9 @@ fn floor_guard_keeps_the_flat_depth_bound_at_the_floor_nodes() {
     let (g, z) = setup();
     let slope = crater(0.15, 0.9).with_absorption_length(0.12).unwrap();
     let flat = crater(0.15, 0.9);
-    let mut target = vec![f64::NAN; g.len()];
-    let mut floor = vec![f64::NAN; g.len()];
-    for i in 0..g.ny {
-        for j in 0..g.nx {
-            let (x, y) = (g.x(j), g.y(i));
-            if x.abs() < 0.7 && y.abs() < 0.6 {
-                target[i * g.nx + j] = 0.1 - 0.35;
-            }
-            if x.abs() < 0.15 {
-                floor[i * g.nx + j] = 0.1 - 0.2;
-            }
-        }
-    }
+    let (target, floor) = pocket_over_floor(&g, [0.7, 0.6], 0.35, |x| x.abs() < 0.15, 0.2);
     let margin = 0.02;
-    let p = Problem {
-        grid: g,
-        surface: &z,
-        target: &target,
-        floor: Some(&floor),
-        models: vec![&slope],
-    };
-    let s = Settings {
-        floor_margin: margin,
-        ..Settings::default()
-    };
-    let r = plan(&p, &s).unwrap();
+    let r = plan_above_floor(g, &z, &target, &floor, vec![&slope], margin);
     assert!(r.shots.len() >= 2, "{} shots: {}", r.shots.len(), r.message);
     let shots: Vec<Shot> = r.shots.iter().map(|s| s.shot).collect();
     let fc = compose(
