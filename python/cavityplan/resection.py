@@ -475,7 +475,7 @@ def add_resect_parser(sub) -> None:
 
 #: Prior strength of :func:`estimate_depth_gains`: the uncalibrated model counts as this many
 #: observed shots of its setting (docs/resection-planner.md says how it was chosen).
-GAIN_PRIOR_SHOTS = 2.0
+GAIN_PRIOR_SHOTS = 4.0
 #: Range a depth gain is clipped to.
 GAIN_BOUNDS = (0.5, 2.0)
 

@@ -103,7 +103,7 @@ class StudySettings:
     levels: tuple | None = None
     scan_lateral_mm: float = 0.020
     scan_bscan_mm: float = 0.040
-    gain_prior_shots: float = 2.0
+    gain_prior_shots: float = 4.0  # GAIN_PRIOR_SHOTS (chosen on held-out cases: docs/resection-planner.md)
 
     def validate(self) -> None:
         for name in (
