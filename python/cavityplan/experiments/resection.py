@@ -15,9 +15,13 @@
    - ``cl``: closed loop: plan on the measured surface, fire the first ``shots_per_round``
      shots, render the OCT scan of the true surface, ``reconstruct`` it, replan from the
      reconstruction; until the plan is empty, the shot limit or ``max_rounds`` (the last
-     round fires the whole remaining plan);
+     round fires the whole remaining plan); after every round the depth gains of the laser
+     settings are re-estimated from what the fired shots removed
+     (:func:`cavityplan.resection.estimate_depth_gains`) and the next plan uses them;
+   - ``cl-raw``: the closed loop without that correction;
    - ``peer-ff`` / ``peer-cl``: the sampling-MPC peer (``cavityplan.experiments.peer_mpc``, bench ``benches/peer_resection.py``) in the
-     same two protocols (same shot limit, floor margin, rounds and scans).
+     same two protocols (same shot limit, floor margin, rounds and scans), as published;
+   - ``peer-clc``: the peer's closed loop with our depth correction.
 
    Each is scored with ``resection_metrics`` on the simulated (physics) post surface against
    the case surface, target and floor.
