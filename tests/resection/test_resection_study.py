@@ -30,6 +30,48 @@ def _plane(half=1.2, step=0.04):
 
 
 @needs_prediction
+def test_rescan_gate_refuses_a_scan_that_shows_too_little_removal_and_keeps_deeper_readings():
+    # One shot of SMALL (0.2 mm deep at its axis) fired on a plane; the gate at the default low
+    # gain 0.5 and tolerance 0.1 mm refuses a node where the scan reads less than
+    # 0.5 * 0.2 - 0.1 = 0 mm removed, i.e. a scan that shows the surface untouched or raised.
+    m = DepthModel(**SMALL)
+    before = _plane()
+    shots = [([0.0, 0.0, 0.0], [0, 0, -1], 0)]
+    predicted = cavityplan.predict_shots(before, shots, [m])
+    removal = before.z - predicted.z
+    axis = np.unravel_index(np.argmax(removal), removal.shape)
+    assert removal[axis] > 0.19
+    # a faithful scan (the prediction, plus 0.03 mm of noise) passes whole
+    rng = np.random.default_rng(0)
+    ok = predicted.with_z(predicted.z + rng.uniform(-0.03, 0.03, predicted.z.shape))
+    g, n = study._gate_rescan(ok, before, predicted)
+    assert n == 0 and np.array_equal(g.z, ok.z)
+    # a scan that cut twice as deep is kept (the loop is there to see it)
+    deep = predicted.with_z(before.z - 2 * removal)
+    assert study._gate_rescan(deep, before, predicted)[1] == 0
+    # a scan that reads the crater as untouched (a reflection line at the old surface)
+    bad = before.with_z(before.z + 0.01)
+    g, n = study._gate_rescan(bad, before, predicted)
+    refused = ~np.isfinite(g.z)
+    assert refused[axis] and n == int(refused.sum())
+    # exactly the nodes where the reading is above before - 0.5 removal + 0.1 mm
+    np.testing.assert_array_equal(refused, bad.z > before.z - 0.5 * removal + 0.1)
+    # a surface that rose by more than the tolerance far from any shot is refused too
+    up = predicted.z.copy()
+    assert removal[0, 0] == 0
+    up[0, 0] += 0.2
+    g, n = study._gate_rescan(predicted.with_z(up), before, predicted)
+    assert n == 1 and np.isnan(g.z[0, 0])
+    # the floor guard of the fused map: the lower of scan and expectation on the floor only
+    floor = before.with_z(np.where(np.abs(before.y)[:, None] < 0.2, -1.0, np.nan) + 0 * before.z)
+    fused = study._floor_safe(bad, predicted, floor)
+    on = np.isfinite(floor.z)
+    np.testing.assert_array_equal(fused.z[on], np.minimum(bad.z, predicted.z)[on])
+    np.testing.assert_array_equal(fused.z[~on], bad.z[~on])
+    assert study._floor_safe(bad, predicted, None) is bad
+
+
+@needs_prediction
 def test_peer_recovers_a_target_the_model_cut_and_keeps_off_the_floor():
     m = DepthModel(**SMALL)
     surf = _plane()
