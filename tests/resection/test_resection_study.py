@@ -269,3 +269,28 @@ def test_quick_study_end_to_end(tmp_path):
     rec = study.resection_study(tmp_path / "q", quick=True, seed=0, progress=False)
     assert rec["runs"] and all(r["shots"] <= rec["settings"]["max_shots"] for r in rec["runs"])
     assert (tmp_path / "q" / "table.md").is_file()
+
+
+def test_study_folder_is_replaced_only_when_it_holds_a_previous_study(tmp_path):
+    study._prepare(tmp_path / "new", overwrite=False)  # a new folder is made
+    assert (tmp_path / "new").is_dir()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(FileExistsError, match="exists and is not empty"):
+        study._prepare(mine, overwrite=False)
+    for marker in (None, "not json", json.dumps(["a list"]), json.dumps({"generator": "someone else"})):
+        if marker is not None:
+            (mine / study.MARKER).write_text(marker)
+        with pytest.raises(FileExistsError, match="holds no study.json of a previous study"):
+            study._prepare(mine, overwrite=True)
+        assert (mine / "notes.txt").read_text() == "keep"
+    prev = tmp_path / "prev"
+    (prev / "runs" / "01-pocket").mkdir(parents=True)
+    (prev / "figures").mkdir()
+    (prev / "cases").mkdir()
+    (prev / "table.md").write_text("old")
+    (prev / study.MARKER).write_text(json.dumps({"generator": study.GENERATOR}))
+    study._prepare(prev, overwrite=True)
+    # the study's own outputs go, the cached cases stay
+    assert sorted(p.name for p in prev.iterdir()) == ["cases"]

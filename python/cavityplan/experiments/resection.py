@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._files import prepare_output_dir
+from .._files import prepare_output_dir, read_marker, remove_outputs
 
 MARKER = "study.json"
 GENERATOR = "cavityplan resection-study"
@@ -149,21 +149,13 @@ QUICK = StudySettings(
 def _prepare(out: Path, overwrite: bool) -> None:
     if prepare_output_dir(out, overwrite, replaces="a previous study"):
         return
-    try:
-        ok = json.loads((out / MARKER).read_text()).get("generator") == GENERATOR
-    except (OSError, ValueError, AttributeError):
-        ok = False
-    if not ok:
+    marker = read_marker(out / MARKER)
+    if marker is None or marker.get("generator") != GENERATOR:
         raise FileExistsError(
             f"{out}: is not empty and holds no {MARKER} of a previous study; refusing to overwrite it even with --overwrite"
         )
     # the cached cases and models stay (they depend on the seed and quick only, recorded in them)
-    for name in _OUTPUTS:
-        p = out / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    remove_outputs(out, _OUTPUTS)
 
 
 def load_peer():
