@@ -540,6 +540,86 @@ class DepthCorrection:
         return f"DepthCorrection(gains={np.round(self.gains, 4).tolist()}, shots={self.shots.tolist()})"
 
 
+# Gate of a rescan (gate_rescan): a node is refused where the scan says less was removed than
+# the smallest depth gain the correction allows (GAIN_BOUNDS[0]) times the predicted removal,
+# less SCAN_TOL_MM (about the reconstruction's 99th-percentile error on crater walls, 0.09 mm on
+# the held-out vessel case's good scans), or where it says the surface rose by more than that.
+SCAN_TOL_MM = 0.1
+
+
+def _same_grid_maps(ref_name: str, ref: HeightMap, **maps) -> None:
+    for name, m in maps.items():
+        if not ref.same_grid(m):
+            raise ValueError(f"{name}: expected the grid of {ref_name} ({ref.shape[0]} x {ref.shape[1]} nodes), got {m.shape[0]} x {m.shape[1]} (resample it first)")
+
+
+def gate_rescan(seen, before, predicted, *, low_gain: float | None = None, tol_mm: float = SCAN_TOL_MM):
+    """A rescan with the nodes no plausible cut explains set to NaN, and how many they are.
+
+    For a closed loop that replans from OCT rescans: ``before`` is the surface the shots were
+    fired on (as the loop knew it), ``predicted`` the models' prediction of the shots on it
+    (:func:`predict_shots`), ``seen`` the rescan, all on one grid. Ablation only removes
+    material, and a shot removes at least ``low_gain`` (default: the depth correction's lower
+    gain bound, ``GAIN_BOUNDS[0]`` = 0.5) times what its model predicts, so a node that reads the
+    surface higher than ``before - low_gain * (before - predicted) + tol_mm`` is a reconstruction
+    error (e.g. a reference-reflection line across a crater taken for the surface: on held-out
+    case 08-vessel, ``simulate-resection --seed 1``, 0.7 mm of predicted removal read as none
+    over the vessel, and a loop without the gate cut 0.60 mm into it). Fill refused nodes like
+    unseen ones and keep them out of :func:`estimate_depth_gains`. Readings deeper than
+    predicted are kept: they are what a closed loop is for, and they can only make a planner
+    leave more over a floor.
+
+    Returns
+    -------
+    (HeightMap, int)
+        The gated rescan and the number of refused nodes.
+    """
+    seen = load_height_map(seen, "seen")
+    before = load_height_map(before, "before")
+    predicted = load_height_map(predicted, "predicted")
+    _same_grid_maps("before", before, seen=seen, predicted=predicted)
+    lo = GAIN_BOUNDS[0] if low_gain is None else low_gain
+    for name, v in (("low_gain", lo), ("tol_mm", tol_mm)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+            raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+    b = before.z
+    p = np.where(np.isfinite(predicted.z), predicted.z, b)
+    removal = np.maximum(b - p, 0.0)
+    z = seen.z
+    with np.errstate(invalid="ignore"):
+        bad = np.isfinite(z) & np.isfinite(b) & (z > b - float(lo) * removal + float(tol_mm))
+    n = int(np.count_nonzero(bad))
+    if not n:
+        return seen, 0
+    return seen.with_z(np.where(bad, np.nan, z)), n
+
+
+def floor_safe_surface(measured, expected, floor):
+    """Over the floor's nodes the lower of ``measured`` and ``expected``; elsewhere ``measured``.
+
+    For a closed loop: ``measured`` is the rescan (gated, :func:`gate_rescan`, and filled),
+    ``expected`` the previous surface advanced by the prediction of the shots fired since. The
+    planner keeps floor + margin below the surface it is given, so a surface read too high over a
+    floor makes it cut into the floor; the lower of the two can only make it believe less is left
+    there (where the models cut too shallow the rescan is the lower and is used). Off the floor
+    the rescan is used as it is. ``floor`` None (or all NaN) returns ``measured``.
+    """
+    measured = load_height_map(measured, "measured")
+    if floor is None:
+        return measured
+    expected = load_height_map(expected, "expected")
+    floor = load_height_map(floor, "floor")
+    _same_grid_maps("measured", measured, expected=expected, floor=floor)
+    f = np.isfinite(floor.z)
+    if not f.any():
+        return measured
+    z = measured.z.copy()
+    e = expected.z
+    use = f & np.isfinite(e) & np.isfinite(z)
+    z[use] = np.minimum(z[use], e[use])
+    return measured.with_z(z)
+
+
 def estimate_depth_gains(rounds, models, *, prior_shots: float = GAIN_PRIOR_SHOTS, bounds=GAIN_BOUNDS, iterations: int = 3, fd_step: float = 0.02) -> DepthCorrection:
     """Estimates a depth gain per model from what fired shots actually removed.
 

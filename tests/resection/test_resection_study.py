@@ -44,14 +44,14 @@ def test_rescan_gate_refuses_a_scan_that_shows_too_little_removal_and_keeps_deep
     # a faithful scan (the prediction, plus 0.03 mm of noise) passes whole
     rng = np.random.default_rng(0)
     ok = predicted.with_z(predicted.z + rng.uniform(-0.03, 0.03, predicted.z.shape))
-    g, n = study._gate_rescan(ok, before, predicted)
+    g, n = cavityplan.resection.gate_rescan(ok, before, predicted)
     assert n == 0 and np.array_equal(g.z, ok.z)
     # a scan that cut twice as deep is kept (the loop is there to see it)
     deep = predicted.with_z(before.z - 2 * removal)
-    assert study._gate_rescan(deep, before, predicted)[1] == 0
+    assert cavityplan.resection.gate_rescan(deep, before, predicted)[1] == 0
     # a scan that reads the crater as untouched (a reflection line at the old surface)
     bad = before.with_z(before.z + 0.01)
-    g, n = study._gate_rescan(bad, before, predicted)
+    g, n = cavityplan.resection.gate_rescan(bad, before, predicted)
     refused = ~np.isfinite(g.z)
     assert refused[axis] and n == int(refused.sum())
     # exactly the nodes where the reading is above before - 0.5 removal + 0.1 mm
@@ -60,15 +60,24 @@ def test_rescan_gate_refuses_a_scan_that_shows_too_little_removal_and_keeps_deep
     up = predicted.z.copy()
     assert removal[0, 0] == 0
     up[0, 0] += 0.2
-    g, n = study._gate_rescan(predicted.with_z(up), before, predicted)
+    g, n = cavityplan.resection.gate_rescan(predicted.with_z(up), before, predicted)
     assert n == 1 and np.isnan(g.z[0, 0])
     # the floor guard of the fused map: the lower of scan and expectation on the floor only
     floor = before.with_z(np.where(np.abs(before.y)[:, None] < 0.2, -1.0, np.nan) + 0 * before.z)
-    fused = study._floor_safe(bad, predicted, floor)
+    fused = cavityplan.resection.floor_safe_surface(bad, predicted, floor)
     on = np.isfinite(floor.z)
     np.testing.assert_array_equal(fused.z[on], np.minimum(bad.z, predicted.z)[on])
     np.testing.assert_array_equal(fused.z[~on], bad.z[~on])
-    assert study._floor_safe(bad, predicted, None) is bad
+    assert cavityplan.resection.floor_safe_surface(bad, predicted, None) is bad
+    # bad input names the argument
+    small = HeightMap(before.x[:-1], before.y, before.z[:, :-1])
+    with pytest.raises(ValueError, match="seen: expected the grid of before"):
+        cavityplan.resection.gate_rescan(small, before, predicted)
+    with pytest.raises(ValueError, match="floor: expected the grid of measured"):
+        cavityplan.resection.floor_safe_surface(bad, predicted, small)
+    for kw in ({"low_gain": -1.0}, {"tol_mm": float("nan")}, {"low_gain": True}):
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            cavityplan.resection.gate_rescan(ok, before, predicted, **kw)
 
 
 @needs_prediction

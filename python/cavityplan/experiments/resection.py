@@ -299,65 +299,6 @@ def _fill(measured, expected):
     return measured.with_z(np.where(np.isfinite(z), z, expected.z))
 
 
-# Gate of a rescan (_gate_rescan): a node is refused where the scan says less was removed than
-# the smallest depth gain the correction allows (GAIN_BOUNDS[0]) times the predicted removal,
-# less SCAN_TOL_MM (about the reconstruction's 99th-percentile error on crater walls, 0.09 mm on
-# the held-out vessel case's good scans), or where it says the surface rose by more than that.
-SCAN_TOL_MM = 0.1
-
-
-def _gate_rescan(seen, before, predicted, *, low_gain=None, tol_mm=SCAN_TOL_MM):
-    """The rescan with the nodes no plausible cut explains set to NaN, and how many they are.
-
-    Ablation only removes material, and a shot removes at least ``low_gain`` times what its
-    model predicts (the correction's lower gain bound) where the model says it cuts: a scan
-    that reads the surface higher than ``before - low_gain * (before - predicted) + tol_mm`` is a
-    reconstruction error (e.g. a reference-reflection line across a crater taken for the
-    surface; held-out 08-vessel, ``simulate-resection --seed 1``: 0.7 mm of predicted removal
-    read as none over the vessel, and the closed loop cut 0.60 mm into it). Refused nodes are
-    filled like unseen ones (:func:`_fill`) and the depth correction does not see them. Readings
-    deeper than predicted are kept: they are what the closed loop is for, and they can only
-    make the planner leave more over a floor."""
-    from ..resection import GAIN_BOUNDS
-
-    lo = GAIN_BOUNDS[0] if low_gain is None else float(low_gain)
-    b = before.z
-    p = np.where(np.isfinite(predicted.z), predicted.z, b)
-    removal = np.maximum(b - p, 0.0)
-    z = seen.z
-    with np.errstate(invalid="ignore"):
-        bad = np.isfinite(z) & np.isfinite(b) & (z > b - lo * removal + tol_mm)
-    n = int(np.count_nonzero(bad))
-    if not n:
-        return seen, 0
-    return seen.with_z(np.where(bad, np.nan, z)), n
-
-
-def _floor_safe(measured, expected, floor):
-    """Over the floor's nodes, the lower of the rescan and the expected surface (the previous
-    measurement advanced by the prediction of the shots fired since); elsewhere the rescan.
-
-    The planner keeps the predicted surface at floor + margin from the surface it is given, so a
-    rescan that reads the surface too high over a floor (a reconstruction error: e.g. a
-    reference-reflection line across a crater taken for the surface) makes it cut the material it
-    believes is left, into the floor. On held-out case 08-vessel (``simulate-resection --seed 1``)
-    one scan read the crater's floor up to 1.2 mm too high over 2841 floor nodes and the closed
-    loop crossed the vessel by 0.60 mm. Taking the lower of the two there can only make the
-    planner believe less is left over the floor (it leaves material, never cuts deeper); where
-    the models predict too shallow a cut the rescan is the lower and is used. Off the floor the
-    rescan is used as it is (the closed loop is there to see what the models missed)."""
-    if floor is None:
-        return measured
-    f = np.isfinite(floor.z)
-    if not f.any():
-        return measured
-    z = measured.z.copy()
-    e = expected.z
-    use = f & np.isfinite(e) & np.isfinite(z)
-    z[use] = np.minimum(z[use], e[use])
-    return measured.with_z(z)
-
-
 def run_method(
     method: str,
     case: Case,
@@ -377,7 +318,7 @@ def run_method(
     tissue in the phantom that is fired (a physics the models were not fitted on)."""
     from ..heightmap import resection_metrics
     from ..oct import read_scan, reconstruct
-    from ..resection import estimate_depth_gains
+    from ..resection import estimate_depth_gains, floor_safe_surface, gate_rescan
     from ..simulate import Phantom, SimShot, fire_shots, render_height_map_scan
     from ..simulate.heightmap_scan import HeightMapScanSettings
 
@@ -389,7 +330,7 @@ def run_method(
     measured = case.surface
     fired: list = []
     unseen: list = []  # per scan: fraction of case nodes the reconstruction missed
-    rejected: list = []  # per scan: fraction of case nodes the gate refused (_gate_rescan)
+    rejected: list = []  # per scan: fraction of case nodes the gate refused (resection.gate_rescan)
     plan_times: list = []
     plan_info: list = []
     corrections: list = []
@@ -446,7 +387,7 @@ def run_method(
         unseen.append(float(np.mean(~np.isfinite(seen.z))))
         # the scan is gated by what the shots can have removed before anything trusts it
         prior = predict_shots(measured, batch, models)
-        seen, n_rejected = _gate_rescan(seen, measured, prior)
+        seen, n_rejected = gate_rescan(seen, measured, prior)
         rejected.append(n_rejected / seen.z.size)
         if correct:
             # what the fired shots removed (this scan against the surface they were fired
@@ -459,7 +400,7 @@ def run_method(
             corrections.append({**corr.to_dict(), "seconds": round(time.perf_counter() - t0, 4)})
         expected = predict_shots(measured, batch, models)
         expected = expected.with_z(np.where(np.isfinite(expected.z), expected.z, measured.z))
-        measured = _floor_safe(_fill(seen, expected), expected, case.floor)
+        measured = floor_safe_surface(_fill(seen, expected), expected, case.floor)
         shutil.rmtree(scan_dir)  # the B-scans are big; the reconstruction is what the planner saw
     true.save(out_dir / "post.npz", overwrite=True)
     m = resection_metrics(case.surface, true, case.target, case.floor)
