@@ -414,6 +414,21 @@ fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
     ]
 }
 
+/// A node a shot reaches, with what the derivative pass needs: row-major index and (i, j), the
+/// depth d and its partials dd/ds, dd/dcos, u = (I - v v^T)(P - c), s = |u| and v . (P - c).
+#[derive(Debug, Clone, Copy)]
+struct Reached {
+    idx: usize,
+    i: usize,
+    j: usize,
+    d: f64,
+    gs: f64,
+    gc: f64,
+    u: [f64; 3],
+    s: f64,
+    ve: f64,
+}
+
 /// Neighbour indices (lo, hi) of index k in 0..n for a central difference, one-sided at the edge
 /// or next to an unknown node.
 #[inline]
@@ -629,12 +644,17 @@ pub fn compose<M: SurfaceDepth>(
     let mut sideways = false;
     let mut hit_list = Vec::new();
     // Scratch per shot.
-    let mut dep: Vec<(usize, f64, f64, f64, [f64; 3], f64)> = Vec::new();
+    let mut dep: Vec<Reached> = Vec::new();
+    // Scratch of the derivative pass: the unit radial direction (I - v v^T)(P - c) / s of each
+    // entry of `dep` (zero where s <= S_EPS), and one tangent's new values.
+    let mut radial: Vec<[f64; 3]> = Vec::new();
+    let mut upd: Vec<[f64; 3]> = Vec::new();
     // Window-mean tangents (a, b) of each entry of `dep` when the slope is averaged.
     let mut frames: Vec<([f64; 3], [f64; 3])> = Vec::new();
     // Scratch of the batched evaluation: node, (I - v v^T)(P - c), s, f(s), f'(s).
     let mut bidx: Vec<usize> = Vec::new();
     let mut bu: Vec<[f64; 3]> = Vec::new();
+    let mut bve: Vec<f64> = Vec::new();
     let (mut bdist, mut bd, mut bg): (Vec<f64>, Vec<f64>, Vec<f64>) =
         (Vec::new(), Vec::new(), Vec::new());
     for (k, shot) in shots.iter().enumerate() {
@@ -692,6 +712,7 @@ pub fn compose<M: SurfaceDepth>(
             bidx.clear();
             bu.clear();
             bdist.clear();
+            bve.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
                     let p = pts[i * nx + j];
@@ -712,13 +733,25 @@ pub fn compose<M: SurfaceDepth>(
                     bidx.push(i * nx + j);
                     bu.push(u);
                     bdist.push(s);
+                    bve.push(ve);
                 }
             }
             bd.resize(bdist.len(), 0.0);
             bg.resize(bdist.len(), 0.0);
             net.flat_batch(&bdist, &mut bd, &mut bg);
             for q in 0..bdist.len() {
-                dep.push((bidx[q], bd[q], bg[q], 0.0, bu[q], bdist[q]));
+                let idx = bidx[q];
+                dep.push(Reached {
+                    idx,
+                    i: idx / nx,
+                    j: idx % nx,
+                    d: bd[q],
+                    gs: bg[q],
+                    gc: 0.0,
+                    u: bu[q],
+                    s: bdist[q],
+                    ve: bve[q],
+                });
             }
         }
         for i in (if slope { bx.i0 } else { bx.i1 })..bx.i1 {
@@ -756,7 +789,17 @@ pub fn compose<M: SurfaceDepth>(
                 if dc != 0.0 {
                     any_slope = true;
                 }
-                dep.push((i * nx + j, d, ds, dc, u, s));
+                dep.push(Reached {
+                    idx: i * nx + j,
+                    i,
+                    j,
+                    d,
+                    gs: ds,
+                    gc: dc,
+                    u,
+                    s,
+                    ve,
+                });
             }
         }
         // Tangents of this shot's own parameters start at zero on its reach box.
@@ -770,6 +813,14 @@ pub fn compose<M: SurfaceDepth>(
         let vertical = v[0] == 0.0 && v[1] == 0.0;
         if per > 0 && !dep.is_empty() {
             let pd = shot_param_derivs(shot, params);
+            radial.clear();
+            radial.extend(dep.iter().map(|r| {
+                if r.s > S_EPS {
+                    [r.u[0] / r.s, r.u[1] / r.s, r.u[2] / r.s]
+                } else {
+                    [0.0; 3]
+                }
+            }));
             for (t, patch) in tangents.iter_mut().enumerate() {
                 let own = owner[t] == k;
                 let inter = patch.b.intersect(&bx);
@@ -822,17 +873,40 @@ pub fn compose<M: SurfaceDepth>(
                 } else {
                     None
                 };
-                let mut upd: Vec<(usize, [f64; 3])> = Vec::with_capacity(dep.len());
-                for (e_k, &(idx, d, gs, gc, u, s)) in dep.iter().enumerate() {
-                    let (i, j) = (idx / nx, idx % nx);
+                if still_normal {
+                    // A shot's own position tangent (dv = 0): zero before the shot, so
+                    // tp = 0 and cos theta does not move; written straight into its patch
+                    // (its box is the reach box, which holds every reached node). The same
+                    // operations as the general loop below, so the same bits.
+                    let (b, w) = (patch.b, patch.b.width());
+                    let tp = [0.0f64; 3];
+                    let mut lateral = false;
+                    for (r, sh) in dep.iter().zip(radial.iter()) {
+                        let mut dsv = 0.0;
+                        if r.s > S_EPS {
+                            dsv = dot(sh, &sub(&tp, &dcp)) - r.ve * dot(sh, &dvp);
+                        }
+                        let dcos = 0.0;
+                        let dd = r.gs * dsv + r.gc * dcos;
+                        let nt = [
+                            tp[0] + dd * v[0] + r.d * dvp[0],
+                            tp[1] + dd * v[1] + r.d * dvp[1],
+                            tp[2] + dd * v[2] + r.d * dvp[2],
+                        ];
+                        lateral |= nt[0] != 0.0 || nt[1] != 0.0;
+                        patch.v[(r.i - b.i0) * w + (r.j - b.j0)] = nt;
+                    }
+                    patch.lateral |= lateral;
+                    continue;
+                }
+                upd.clear();
+                for (e_k, (r, sh)) in dep.iter().zip(radial.iter()).enumerate() {
+                    let (i, j, d, gs, gc, s) = (r.i, r.j, r.d, r.gs, r.gc, r.s);
                     let tp = patch.get(i, j);
-                    let p = pts[idx];
-                    let e = sub(&p, &c);
-                    let ve = dot(&v, &e);
+                    let ve = r.ve;
                     let mut dsv = 0.0;
                     if s > S_EPS {
-                        let sh = [u[0] / s, u[1] / s, u[2] / s];
-                        dsv = dot(&sh, &sub(&tp, &dcp)) - ve * dot(&sh, &dvp);
+                        dsv = dot(sh, &sub(&tp, &dcp)) - ve * dot(sh, &dvp);
                     }
                     let mut dcos = 0.0;
                     if gc != 0.0 && !still_normal {
@@ -875,23 +949,23 @@ pub fn compose<M: SurfaceDepth>(
                         tp[1] + dd * v[1] + d * dvp[1],
                         tp[2] + dd * v[2] + d * dvp[2],
                     ];
-                    upd.push((idx, nt));
+                    upd.push(nt);
                 }
-                for (idx, nt) in upd {
-                    let (i, j) = (idx / nx, idx % nx);
+                for (r, nt) in dep.iter().zip(upd.iter()) {
+                    let (i, j) = (r.i, r.j);
                     if nt[0] != 0.0 || nt[1] != 0.0 {
                         patch.lateral = true;
                     }
                     if patch.b.contains(i, j) {
                         let w = patch.b.width();
-                        patch.v[(i - patch.b.i0) * w + (j - patch.b.j0)] = nt;
+                        patch.v[(i - patch.b.i0) * w + (j - patch.b.j0)] = *nt;
                     }
                 }
             }
         }
         // Move the points.
         let lat = (v[0] * v[0] + v[1] * v[1]).sqrt();
-        for &(idx, d, _, _, _, _) in dep.iter() {
+        for &Reached { idx, d, .. } in dep.iter() {
             let p = &mut pts[idx];
             p[0] += d * v[0];
             p[1] += d * v[1];
