@@ -6,23 +6,68 @@ z points up, out of the tissue; the incident vector points into it.
 """
 
 from . import _core
-from .dataset import CavityDataset, ProcessedCavity, process_cavity
-from .fitting import LMSettings
-from .heightmap import HeightMap, ResectionMetrics, load_height_map, resection_metrics
-from .kinematics import LEVER, PredictedCavity, cavity_jacobian, normal_equations, predict_cavity
-from .model import DepthModel, fit_depth_model
-from .planning import PlanConstraints, PlanResult, PlanSettings, PlanStatus, plan, plan_many
-from .resection import ResectionPlan, plan_resection, predict_shots
-from .volume import (
-    GridDepth,
-    LaserPlane,
-    RadialDepth,
-    VolumeMetrics,
-    depth_of_cut,
-    laser_plane,
-    measured_depth_field,
-    volume_metrics,
-)
+
+# The public names, imported on first use (PEP 562): `import cavityplan` and the `cavityplan
+# resect` CLI call load only what they use (the dataset and fitting modules, and what those
+# import, cost ~0.1 s of a CLI call's start-up). `from cavityplan import X`, `cavityplan.X` and
+# `dir(cavityplan)` work as before.
+_LAZY = {
+    "CavityDataset": "dataset",
+    "ProcessedCavity": "dataset",
+    "process_cavity": "dataset",
+    "LMSettings": "fitting",
+    "HeightMap": "heightmap",
+    "ResectionMetrics": "heightmap",
+    "load_height_map": "heightmap",
+    "resection_metrics": "heightmap",
+    "LEVER": "kinematics",
+    "PredictedCavity": "kinematics",
+    "cavity_jacobian": "kinematics",
+    "normal_equations": "kinematics",
+    "predict_cavity": "kinematics",
+    "DepthModel": "model",
+    "fit_depth_model": "model",
+    "PlanConstraints": "planning",
+    "PlanResult": "planning",
+    "PlanSettings": "planning",
+    "PlanStatus": "planning",
+    "plan": "planning",
+    "plan_many": "planning",
+    "ResectionPlan": "resection",
+    "plan_resection": "resection",
+    "predict_shots": "resection",
+    "GridDepth": "volume",
+    "LaserPlane": "volume",
+    "RadialDepth": "volume",
+    "VolumeMetrics": "volume",
+    "depth_of_cut": "volume",
+    "laser_plane": "volume",
+    "measured_depth_field": "volume",
+    "volume_metrics": "volume",
+}
+
+
+def __getattr__(name: str):
+    mod = _LAZY.get(name)
+    if mod is None:
+        # A submodule not imported yet (``cavityplan.dataset`` after a bare ``import cavityplan``).
+        import importlib.util
+
+        if not name.startswith("__") and importlib.util.find_spec(f"{__name__}.{name}") is not None:
+            import importlib
+
+            return importlib.import_module(f"{__name__}.{name}")
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 __version__ = _core.__version__
 

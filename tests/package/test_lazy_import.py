@@ -1,0 +1,57 @@
+"""`cavityplan`'s public names are imported on first use: the `resect` CLI call loads only what it needs."""
+
+import subprocess
+import sys
+
+import pytest
+
+import cavityplan
+
+# Modules a plan call does not need at import: the OCT and dataset side, and what they import.
+NOT_ON_THE_RESECT_PATH = ("scipy", "cv2", "matplotlib", "tifffile", "cavityplan.dataset", "cavityplan.oct", "cavityplan.simulate")
+
+
+def _loaded_after(code: str) -> set[str]:
+    out = subprocess.run(
+        [sys.executable, "-c", code + "\nimport sys\nprint(' '.join(sorted(sys.modules)))"],
+        capture_output=True, text=True, check=True, timeout=120,
+    )  # fmt: skip
+    return set(out.stdout.split())
+
+
+@pytest.mark.parametrize(
+    "code",
+    [
+        "import cavityplan",
+        "import cavityplan.resection_cli",
+        "from cavityplan.cli import _resect_parser; _resect_parser(); import cavityplan.resection",
+    ],
+)
+def test_the_resect_path_does_not_import_the_dataset_side(code):
+    loaded = _loaded_after(code)
+    bad = sorted(m for m in NOT_ON_THE_RESECT_PATH if m in loaded)
+    assert not bad, f"{code!r} imported {bad}"
+
+
+def test_the_check_sees_an_eager_import():
+    assert "cavityplan.dataset" in _loaded_after("import cavityplan; cavityplan.CavityDataset")
+
+
+def test_every_public_name_resolves_and_is_listed():
+    for name in cavityplan.__all__:
+        obj = getattr(cavityplan, name)
+        assert getattr(obj, "__name__", name) == name or name == "LEVER", name
+    assert set(cavityplan.__all__) <= set(dir(cavityplan))
+    ns: dict = {}
+    exec("from cavityplan import *", ns)
+    assert set(cavityplan.__all__) <= set(ns)
+    from cavityplan import DepthModel, plan_resection  # noqa: F401 (the import form)
+    from cavityplan.model import DepthModel as D
+
+    assert DepthModel is D
+
+
+def test_submodules_and_unknown_names():
+    assert cavityplan.heightmap.HeightMap is cavityplan.HeightMap
+    with pytest.raises(AttributeError, match="no attribute 'not_a_name'"):
+        cavityplan.not_a_name  # noqa: B018
