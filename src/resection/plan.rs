@@ -35,8 +35,8 @@
 //!   Gauss-Newton iterations; every iterate is feasible, so every returned plan is.
 
 use super::predict::{
-    compose, direction_tilt, height_map, tilt_direction, Composition, Grid, Params, Shot,
-    SurfaceDepth,
+    compose_cached, direction_tilt, height_map, tilt_direction, Composition, Grid, Params,
+    PassCache, Shot, SurfaceDepth,
 };
 use crate::error::{CoreError, Result};
 use clarabel::algebra::CscMatrix;
@@ -260,6 +260,9 @@ struct Ctx<'a, M: SurfaceDepth> {
     /// Crop nodes with a floor (L finite) and their index box [i0, i1, j0, j1).
     floor_nodes: Vec<usize>,
     floor_box: [usize; 4],
+    /// First passes of the last composition's shots (`compose_cached`): an appended or removed
+    /// shot recomputes only the shots after the first that changed.
+    passes: PassCache,
 }
 
 /// Wall time of the planner's phases (s): where a run's time goes.
@@ -387,7 +390,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
     fn compose(&mut self, shots: &[Shot], params: Params, hits: bool) -> Result<Composition> {
         self.nfev += 1;
         let t0 = Instant::now();
-        let c = compose(
+        let c = compose_cached(
             &self.g,
             self.z,
             shots,
@@ -395,6 +398,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             &self.reach,
             params,
             hits,
+            Some(&mut self.passes),
         );
         if self.guard && c.is_ok() {
             self.guard_flat(shots);
@@ -1328,6 +1332,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         guard_z: Vec::new(),
         floor_nodes: Vec::new(),
         floor_box: [0; 4],
+        passes: PassCache::new(),
     };
     {
         let (mut b, mut nodes) = ([usize::MAX, 0, usize::MAX, 0], Vec::new());

@@ -596,6 +596,71 @@ pub fn compose<M: SurfaceDepth>(
     params: Params,
     hits: bool,
 ) -> Result<Composition> {
+    compose_cached(grid, z, shots, nets, reach, params, hits, None)
+}
+
+/// What the first pass of one shot found on the surface before it (the nodes it reaches, their
+/// depths and partials, the window-mean tangents): a function of that surface and the shot
+/// alone, so a later composition whose shots begin with the same shots can take it as it is.
+#[derive(Debug, Clone, Default)]
+struct FirstPass {
+    dep: Vec<Reached>,
+    frames: Vec<([f64; 3], [f64; 3])>,
+    any_slope: bool,
+}
+
+/// What a [`PassCache`] was filled for: grid, the heights' address and length, the models'
+/// addresses and the bits of their reach radii.
+type CacheKey = (Grid, usize, usize, Vec<usize>, Vec<u64>);
+
+/// The first passes of the last composition's shots, for [`compose_cached`]: a composition
+/// whose shots begin with the same shots (bit for bit) on the same surface and models skips
+/// the first pass (the model evaluations, normals and depths) of that common prefix and replays
+/// the rest (moves, tangents) exactly as [`compose`] does, so it gives the same bits. What a
+/// planner gains: an appended shot, a removed one and the final composition cost only the
+/// shots after the first that changed.
+#[derive(Debug, Default)]
+pub struct PassCache {
+    /// The surface and models the passes were computed for: grid, the heights' address and
+    /// length, the models' addresses and reach radii (a mismatch empties the cache).
+    key: Option<CacheKey>,
+    shots: Vec<Shot>,
+    passes: Vec<FirstPass>,
+    /// Shots whose first pass was taken from the cache, over all compositions (a statistic).
+    pub reused: usize,
+}
+
+impl PassCache {
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+fn same_shot(a: &Shot, b: &Shot) -> bool {
+    a.model == b.model
+        && a.axis_point
+            .iter()
+            .chain(a.direction.iter())
+            .zip(b.axis_point.iter().chain(b.direction.iter()))
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// [`compose`], reusing (and updating) `cache`'s first passes of the shots this composition
+/// shares, as a prefix, with the last one composed through the same cache. The cache must be
+/// used with one surface `z` and one set of models: it checks the grid, the heights' address
+/// and the models' addresses and reach radii, and starts afresh when they differ (the caller
+/// keeps `z` and the models alive and unchanged while it uses the cache, as a planner does).
+#[allow(clippy::too_many_arguments)]
+pub fn compose_cached<M: SurfaceDepth>(
+    grid: &Grid,
+    z: &[f64],
+    shots: &[Shot],
+    nets: &[&M],
+    reach: &[f64],
+    params: Params,
+    hits: bool,
+    mut cache: Option<&mut PassCache>,
+) -> Result<Composition> {
     if z.len() != grid.len() {
         return Err(CoreError::arg(
             "surface",
@@ -620,6 +685,36 @@ pub fn compose<M: SurfaceDepth>(
     for (k, s) in shots.iter().enumerate() {
         s.validate(k, nets.len())?;
     }
+    let reuse = match cache.as_deref_mut() {
+        Some(pc) => {
+            let key = (
+                *grid,
+                z.as_ptr() as usize,
+                z.len(),
+                nets.iter()
+                    .map(|m| *m as *const M as usize)
+                    .collect::<Vec<_>>(),
+                reach.iter().map(|r| r.to_bits()).collect::<Vec<_>>(),
+            );
+            if pc.key.as_ref() != Some(&key) {
+                pc.key = Some(key);
+                pc.shots.clear();
+                pc.passes.clear();
+            }
+            let n = pc
+                .shots
+                .iter()
+                .zip(shots)
+                .take_while(|(a, b)| same_shot(a, b))
+                .count()
+                .min(pc.passes.len());
+            pc.shots.truncate(n);
+            pc.passes.truncate(n);
+            pc.reused += n;
+            n
+        }
+        None => 0,
+    };
     let (nx, ny) = (grid.nx, grid.ny);
     let mut pts: Vec<[f64; 3]> = Vec::with_capacity(grid.len());
     let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -675,12 +770,22 @@ pub fn compose<M: SurfaceDepth>(
         if hits {
             hit_list.push(axis_hit(grid, &pts, &c, &v, side));
         }
-        // Pass 1 on the surface before the shot: depth and partials at every reached node.
+        // Pass 1 on the surface before the shot: depth and partials at every reached node
+        // (or the cache's, computed on the same surface for the same shot).
         let slope = net.has_slope();
         let r2 = r * r * (1.0 + 1e-12);
+        let cached = k < reuse;
         dep.clear();
         frames.clear();
         let mut any_slope = false;
+        if cached {
+            if let Some(pc) = cache.as_deref_mut() {
+                let fp = &mut pc.passes[k];
+                std::mem::swap(&mut dep, &mut fp.dep);
+                std::mem::swap(&mut frames, &mut fp.frames);
+                any_slope = fp.any_slope;
+            }
+        }
         // Slope averaged over the model's lateral scale: window means of the per-spacing
         // tangents over the reach box widened by the window (summed-area tables).
         let (kx, ky) = if slope {
@@ -695,7 +800,7 @@ pub fn compose<M: SurfaceDepth>(
             j0: bx.j0.saturating_sub(kx),
             j1: (bx.j1 + kx).min(nx),
         };
-        let sums = if smooth {
+        let sums = if smooth && !cached {
             Some(BoxSums::build(eb, |i, j| {
                 if pts[i * nx + j][2].is_finite() {
                     Some(unit_frame(&pts, grid, i, j))
@@ -706,7 +811,10 @@ pub fn compose<M: SurfaceDepth>(
         } else {
             None
         };
-        if !slope {
+        if !cached {
+            dep.reserve(bx.count());
+        }
+        if !slope && !cached {
             // No slope term: d = f(s) wherever the surface faces; gather the reached nodes,
             // then evaluate the model over them in one vectorised batch.
             bidx.clear();
@@ -754,7 +862,7 @@ pub fn compose<M: SurfaceDepth>(
                 });
             }
         }
-        for i in (if slope { bx.i0 } else { bx.i1 })..bx.i1 {
+        for i in (if slope && !cached { bx.i0 } else { bx.i1 })..bx.i1 {
             for j in bx.j0..bx.j1 {
                 let p = pts[i * nx + j];
                 if !p[2].is_finite() {
@@ -988,6 +1096,21 @@ pub fn compose<M: SurfaceDepth>(
         } else {
             bx
         });
+        if let Some(pc) = cache.as_deref_mut() {
+            if cached {
+                // Back into the cache (the scratch buffers come back too).
+                let fp = &mut pc.passes[k];
+                std::mem::swap(&mut dep, &mut fp.dep);
+                std::mem::swap(&mut frames, &mut fp.frames);
+            } else {
+                pc.passes.push(FirstPass {
+                    dep: std::mem::take(&mut dep),
+                    frames: std::mem::take(&mut frames),
+                    any_slope,
+                });
+                pc.shots.push(*shot);
+            }
+        }
     }
     Ok(Composition {
         points: pts,

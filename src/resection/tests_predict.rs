@@ -482,3 +482,133 @@ fn own_tangents_equal_the_full_ones_without_a_slope_term() {
         }
     }
 }
+
+fn assert_same_composition(a: &Composition, b: &Composition, what: &str) {
+    let bits = |p: &[f64; 3]| p.map(f64::to_bits);
+    assert!(
+        a.points
+            .iter()
+            .zip(&b.points)
+            .all(|(p, q)| bits(p) == bits(q)),
+        "{what}: points differ"
+    );
+    assert_eq!(a.tangents.len(), b.tangents.len(), "{what}: tangent count");
+    for (ta, tb) in a.tangents.iter().zip(&b.tangents) {
+        assert_eq!(ta.b, tb.b, "{what}: tangent box");
+        assert_eq!(ta.lateral, tb.lateral, "{what}: lateral flag");
+        assert!(
+            ta.v.iter().zip(&tb.v).all(|(p, q)| bits(p) == bits(q)),
+            "{what}: tangent values differ"
+        );
+    }
+    assert_eq!(a.reach_boxes, b.reach_boxes, "{what}: reach boxes");
+    assert_eq!(a.moved_sideways, b.moved_sideways);
+    assert_eq!(a.max_sideways.to_bits(), b.max_sideways.to_bits());
+    assert_eq!(a.hits, b.hits, "{what}: hits");
+}
+
+fn check_cache_sequence<M: SurfaceDepth>(
+    g: &Grid,
+    z: &[f64],
+    nets: &[&M],
+    seqs: &[Vec<Shot>],
+    params: &[Params],
+    tilted: bool,
+) -> usize {
+    let r: Vec<f64> = nets.iter().map(|m| m.reach()).collect();
+    let mut cache = PassCache::new();
+    for (q, s) in seqs.iter().enumerate() {
+        let p = params[q % params.len()];
+        let a = compose(g, z, s, nets, &r, p, true).unwrap();
+        let b = compose_cached(g, z, s, nets, &r, p, true, Some(&mut cache)).unwrap();
+        assert_same_composition(&a, &b, &format!("tilted {tilted}, step {q}, {p:?}"));
+    }
+    cache.reused
+}
+
+#[test]
+fn cached_first_passes_give_the_bits_of_a_fresh_composition() {
+    // A sequence of compositions through one cache (appending, removing, moving a middle shot,
+    // the same shots again, with and without tangents) equals composing each afresh, bit for bit:
+    // vertical and tilted, with and without a slope term, with slope averaging.
+    let g = Grid::new(-1.0, -1.0, 0.02, 0.02, 101, 91).unwrap();
+    let z = wavy(&g);
+    let m0 = Bump {
+        depth: 0.12,
+        radius: 0.35,
+        kappa: 0.6,
+    };
+    let m1 = Bump {
+        depth: 0.08,
+        radius: 0.3,
+        kappa: 0.0,
+    };
+    let sm = Smoothed {
+        inner: &m0,
+        sigma: 0.05,
+    };
+    for tilted in [false, true] {
+        let base = shots(5, tilted, false);
+        let mut moved = base.clone();
+        moved[2].axis_point[0] += 0.013;
+        let mut removed = base.clone();
+        removed.remove(1);
+        let seqs: Vec<Vec<Shot>> = vec![
+            base[..3].to_vec(),
+            base[..4].to_vec(),
+            base.clone(),
+            base.clone(),
+            moved.clone(),
+            base.clone(),
+            removed,
+            base[..2].to_vec(),
+            vec![],
+            base.clone(),
+        ];
+        let params = if tilted {
+            [Params::None, Params::Position, Params::PositionTilt]
+        } else {
+            [Params::None, Params::Position, Params::PositionOwn]
+        };
+        let n0 = check_cache_sequence(&g, &z, &[&m0, &m1], &seqs, &params, tilted);
+        let n1 = check_cache_sequence(&g, &z, &[&sm, &sm], &seqs, &params, tilted);
+        // Appends, repeats and the prefix of a moved or removed shot came from the cache.
+        assert!(n0 >= 15 && n1 >= 15, "reused {n0}, {n1}");
+    }
+}
+
+#[test]
+fn a_cache_used_on_another_surface_starts_afresh() {
+    let g = Grid::new(-1.0, -1.0, 0.02, 0.02, 101, 91).unwrap();
+    let z = wavy(&g);
+    let z2: Vec<f64> = z.iter().map(|v| v + 0.01 * v * v).collect();
+    let m = Bump {
+        depth: 0.1,
+        radius: 0.35,
+        kappa: 0.5,
+    };
+    let r = [m.reach()];
+    let s: Vec<Shot> = shots(3, false, false)
+        .into_iter()
+        .map(|mut s| {
+            s.model = 0;
+            s
+        })
+        .collect();
+    let mut cache = PassCache::new();
+    compose_cached(&g, &z, &s, &[&m], &r, Params::None, false, Some(&mut cache)).unwrap();
+    let b = compose_cached(
+        &g,
+        &z2,
+        &s,
+        &[&m],
+        &r,
+        Params::None,
+        false,
+        Some(&mut cache),
+    )
+    .unwrap();
+    let a = compose(&g, &z2, &s, &[&m], &r, Params::None, false).unwrap();
+    assert_same_composition(&a, &b, "other surface");
+    assert_eq!(cache.reused, 0);
+}
