@@ -215,31 +215,8 @@ pub fn any_array<'py>(
     arg: &str,
     obj: &Bound<'py, PyAny>,
 ) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
-    if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
-        if let Ok(r) = a.try_readonly() {
-            return Ok(r);
-        }
-    }
-    let py = obj.py();
-    let type_name = obj
-        .get_type()
-        .name()
-        .map(|n| n.to_string())
-        .unwrap_or_else(|_| "?".into());
-    let conv = py
-        .import("numpy")?
-        .call_method1("asarray", (obj, "float64"))
-        .map_err(|e| {
-            PyTypeError::new_err(format!(
-                "{arg}: expected an array of numbers, got {type_name} ({e})"
-            ))
-        })?;
-    let a = conv.cast_into::<PyArrayDyn<f64>>().map_err(|_| {
-        PyTypeError::new_err(format!(
-            "{arg}: expected an array of numbers, got {type_name}"
-        ))
-    })?;
-    a.try_readonly()
+    input(arg, obj)?
+        .try_readonly()
         .map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))
 }
 
@@ -299,4 +276,318 @@ pub fn vector_of<const N: usize>(arg: &str, a: &Bound<'_, PyArrayDyn<f64>>) -> P
     // SAFETY: see rows_of; the view is dropped before this function returns.
     let v = unsafe { a.as_array() };
     finite_array(arg, v.iter())
+}
+
+// ----------------------------------------------------------------------------------------
+// Checks of the topic modules' arguments: one function per kind of argument, each naming
+// the argument, what it expects and what it got, so that the bindings only convert and call.
+
+/// A finite scalar, naming `arg`.
+pub fn finite_scalar(arg: &str, x: f64) -> PyResult<f64> {
+    if x.is_finite() {
+        Ok(x)
+    } else {
+        Err(PyValueError::new_err(format!(
+            "{arg}: must be finite, got {x}"
+        )))
+    }
+}
+
+/// The shape `sh` equals `want`, naming `arg`, the expected shape (with `note`, e.g. " on the
+/// surface grid") and the one it has.
+pub fn same_shape(arg: &str, sh: &[usize], want: &[usize], note: &str) -> PyResult<()> {
+    if sh != want {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected {}{note}, got {}",
+            shape_str(want),
+            shape_str(sh)
+        )));
+    }
+    Ok(())
+}
+
+/// Every length in `lens` equal, naming each argument and its length under `what`.
+pub fn equal_lengths(what: &str, lens: &[(&str, usize)]) -> PyResult<usize> {
+    let n = lens.first().map_or(0, |l| l.1);
+    if lens.iter().any(|l| l.1 != n) {
+        let parts: Vec<String> = lens.iter().map(|(a, l)| format!("{a} {l}")).collect();
+        return Err(PyValueError::new_err(format!(
+            "{what}: the lengths differ ({})",
+            parts.join(", ")
+        )));
+    }
+    Ok(n)
+}
+
+/// The common batch size of arguments of batch size 1 or n, naming the one that differs.
+pub fn batch_size(lens: &[(&str, usize)]) -> PyResult<usize> {
+    let Some(&(big, n)) = lens.iter().max_by_key(|l| l.1) else {
+        return Ok(1);
+    };
+    for (arg, len) in lens {
+        if *len != 1 && *len != n {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: batch size {len} does not match the batch size {n} of {big}"
+            )));
+        }
+    }
+    Ok(n)
+}
+
+/// The two items of a pair argument (a tuple or list of two, not a string), or a ValueError
+/// naming `arg` and saying what was expected.
+pub fn pair<'py>(
+    arg: &str,
+    what: &str,
+    obj: &Bound<'py, PyAny>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let bad = || PyValueError::new_err(format!("{arg}: expected {what}"));
+    if obj.is_instance_of::<pyo3::types::PyString>() || obj.len().map_err(|_| bad())? != 2 {
+        return Err(bad());
+    }
+    Ok((
+        obj.get_item(0).map_err(|_| bad())?,
+        obj.get_item(1).map_err(|_| bad())?,
+    ))
+}
+
+/// A (N,) bound vector: NaN rejected, +-inf allowed (no bound), naming `arg`.
+pub fn bound_vector<const N: usize>(
+    arg: &str,
+    a: &PyReadonlyArrayDyn<'_, f64>,
+) -> PyResult<[f64; N]> {
+    let v = a.as_array();
+    vector_shape::<N>(arg, v.shape())?;
+    let mut out = [0.0; N];
+    for (o, x) in out.iter_mut().zip(v.iter()) {
+        if x.is_nan() {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: contains NaN (use +-inf for no bound)"
+            )));
+        }
+        *o = *x;
+    }
+    Ok(out)
+}
+
+/// Rows of K from row-major values, each finite, naming `arg` and the first bad row.
+fn finite_rows_of<const K: usize>(
+    arg: &str,
+    values: impl Iterator<Item = f64>,
+    n: usize,
+) -> PyResult<Vec<[f64; K]>> {
+    let mut out = Vec::with_capacity(n);
+    let mut row = [0.0; K];
+    for (i, x) in values.enumerate() {
+        row[i % K] = x;
+        if i % K == K - 1 {
+            if let Some(bad) = row.iter().find(|x| !x.is_finite()) {
+                return Err(PyValueError::new_err(format!(
+                    "{arg}: row {} holds a non-finite value ({bad})",
+                    i / K
+                )));
+            }
+            out.push(row);
+        }
+    }
+    Ok(out)
+}
+
+/// An (N, K) float64 array as N finite rows (N may be 0; any layout, copied), naming `arg`.
+pub fn finite_rows<const K: usize>(
+    arg: &str,
+    a: &PyReadonlyArrayDyn<'_, f64>,
+) -> PyResult<Vec<[f64; K]>> {
+    let v = a.as_array();
+    match v.shape() {
+        [n, k] if *k == K => finite_rows_of::<K>(arg, v.iter().copied(), *n),
+        sh => Err(PyValueError::new_err(format!(
+            "{arg}: expected (N, {K}), got {}",
+            shape_str(sh)
+        ))),
+    }
+}
+
+/// One (K,) vector or a batch (N, K) of them, finite, naming `arg`.
+pub fn one_or_batch<const K: usize>(
+    arg: &str,
+    a: &PyReadonlyArrayDyn<'_, f64>,
+) -> PyResult<Vec<[f64; K]>> {
+    let v = a.as_array();
+    match v.shape() {
+        [k] if *k == K => finite_rows_of::<K>(arg, v.iter().copied(), 1),
+        [n, k] if *k == K => finite_rows_of::<K>(arg, v.iter().copied(), *n),
+        sh => Err(PyValueError::new_err(format!(
+            "{arg}: expected ({K},) or (N, {K}), got {}",
+            shape_str(sh)
+        ))),
+    }
+}
+
+/// Linear constraint rows (A_i, b_i): A (k, 6) and b (k,), each row finite, naming `a_arg`,
+/// `b_arg` and the row; with `single`, one row may also be given as A (6,) and a scalar b.
+pub fn linear_rows(
+    a_arg: &str,
+    a: &PyReadonlyArrayDyn<'_, f64>,
+    b_arg: &str,
+    b: &PyReadonlyArrayDyn<'_, f64>,
+    single: bool,
+) -> PyResult<Vec<([f64; 6], f64)>> {
+    let (av, bv) = (a.as_array(), b.as_array());
+    let k = match av.shape() {
+        [6] if single => 1,
+        [k, 6] => *k,
+        sh => {
+            return Err(PyValueError::new_err(format!(
+                "{a_arg}: expected (k, 6), got {}",
+                shape_str(sh)
+            )))
+        }
+    };
+    let b_ok = match bv.shape() {
+        [] => single && k == 1,
+        [n] => *n == k,
+        _ => false,
+    };
+    if !b_ok {
+        return Err(PyValueError::new_err(format!(
+            "{b_arg}: expected ({k},) to match {a_arg}, got {}",
+            shape_str(bv.shape())
+        )));
+    }
+    let rows = finite_rows_of::<6>(a_arg, av.iter().copied(), k)?;
+    let mut out = Vec::with_capacity(k);
+    for (i, (r, &bi)) in rows.into_iter().zip(bv.iter()).enumerate() {
+        if !bi.is_finite() {
+            return Err(PyValueError::new_err(format!(
+                "{b_arg}: row {i} holds a non-finite value ({bi})"
+            )));
+        }
+        out.push((r, bi));
+    }
+    Ok(out)
+}
+
+/// (N, M, 3) or (M, 3) as N point sets of M >= 1 rows (shapes checked here, finiteness by
+/// the core), naming `arg`.
+pub fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f64; 3]>>> {
+    let v = a.as_array();
+    match v.shape() {
+        [_, _] => Ok(vec![rows(arg, a)?.into_owned()]),
+        [_, m, 3] if *m > 0 => Ok(v
+            .outer_iter()
+            .map(|set| set.outer_iter().map(|r| [r[0], r[1], r[2]]).collect())
+            .collect()),
+        sh => Err(PyValueError::new_err(format!(
+            "{arg}: expected (M, 3) or (N, M, 3) with M >= 1, got {}",
+            shape_str(sh)
+        ))),
+    }
+}
+
+/// A C-contiguous 2-D float64 array (a height map (ny, nx)) as its flat row-major data and
+/// its two sizes, naming `arg`.
+pub fn map2<'a>(
+    arg: &str,
+    a: &'a PyReadonlyArrayDyn<'_, f64>,
+) -> PyResult<(&'a [f64], usize, usize)> {
+    let sh = a.shape();
+    let [ny, nx] = sh else {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected a (ny, nx) array, got {} dimensions",
+            sh.len()
+        )));
+    };
+    let (ny, nx) = (*ny, *nx);
+    Ok((c_order(arg, a, "float64")?, ny, nx))
+}
+
+/// A 2-D float64 array of any layout as a row-major copy and its (rows, cols), naming `arg`.
+pub fn matrix(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<(Vec<f64>, usize, usize)> {
+    let v = a.as_array();
+    let [rows, cols] = *v.shape() else {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected a 2-D (rows, cols) array, got shape {}",
+            shape_str(v.shape())
+        )));
+    };
+    // Row-major copy: values[i, j] -> flat i * cols + j, whatever the strides.
+    Ok((v.iter().copied().collect(), rows, cols))
+}
+
+/// An (N, K) integer array of non-negative indices as rows, naming `arg` and the bad row.
+pub fn index_rows<const K: usize>(
+    arg: &str,
+    a: &PyReadonlyArrayDyn<'_, i64>,
+) -> PyResult<Vec<[usize; K]>> {
+    let t = a.as_array();
+    let n = match t.shape() {
+        [n, k] if *k == K => *n,
+        sh => {
+            return Err(PyValueError::new_err(format!(
+                "{arg}: expected (T, {K}), got {}",
+                shape_str(sh)
+            )))
+        }
+    };
+    let mut out = Vec::with_capacity(n);
+    for (k, row) in t.outer_iter().enumerate() {
+        let mut idx = [0usize; K];
+        for (x, &i) in idx.iter_mut().zip(row.iter()) {
+            *x = usize::try_from(i).map_err(|_| {
+                PyValueError::new_err(format!("{arg}: row {k} has a negative index {i}"))
+            })?;
+        }
+        out.push(idx);
+    }
+    Ok(out)
+}
+
+/// A fresh (rows, cols) numpy array from the core's row-major output (a size mismatch is a
+/// bug of the core, raised as RuntimeError naming `what`).
+pub fn array2<'py, T: numpy::Element>(
+    py: Python<'py>,
+    what: &str,
+    shape: (usize, usize),
+    v: Vec<T>,
+) -> PyResult<Bound<'py, numpy::PyArray2<T>>> {
+    use numpy::IntoPyArray;
+    numpy::ndarray::Array2::from_shape_vec(shape, v)
+        .map(|a| a.into_pyarray(py))
+        .map_err(|e| PyRuntimeError::new_err(format!("{what}: {e}")))
+}
+
+/// A fresh (N, K) numpy array from the core's rows, naming `what` on a (buggy) size mismatch.
+pub fn rows_array<'py, const K: usize>(
+    py: Python<'py>,
+    what: &str,
+    v: Vec<[f64; K]>,
+) -> PyResult<Bound<'py, numpy::PyArray2<f64>>> {
+    let n = v.len();
+    array2(py, what, (n, K), v.into_iter().flatten().collect())
+}
+
+/// A fresh (n, rows, cols) numpy array from the core's row-major output, naming `what` on a
+/// (buggy) size mismatch.
+pub fn array3<'py, T: numpy::Element>(
+    py: Python<'py>,
+    what: &str,
+    shape: (usize, usize, usize),
+    v: Vec<T>,
+) -> PyResult<Bound<'py, numpy::PyArray3<T>>> {
+    use numpy::IntoPyArray;
+    numpy::ndarray::Array3::from_shape_vec(shape, v)
+        .map(|a| a.into_pyarray(py))
+        .map_err(|e| PyRuntimeError::new_err(format!("{what}: {e}")))
+}
+
+/// Integer entries that are all >= 0, naming `arg` and the first negative one.
+pub fn non_negative(arg: &str, v: &[i64]) -> PyResult<()> {
+    match v.iter().position(|&p| p < 0) {
+        Some(i) => Err(PyValueError::new_err(format!(
+            "{arg}: entry {i} is negative ({})",
+            v[i]
+        ))),
+        None => Ok(()),
+    }
 }

@@ -1,6 +1,6 @@
 //! Binding of [`crate::depth::DepthNet`].
 
-use super::convert::{guard, to_py, vec1, vector};
+use super::convert::{guard, same_shape, to_py, vec1, vector};
 use crate::depth::DepthNet;
 use numpy::ndarray::ArrayD;
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn};
@@ -74,13 +74,7 @@ impl PyDepthNet {
     )> {
         guard(|| {
             let (a, c) = (s.as_array(), cos_theta.as_array());
-            if a.shape() != c.shape() {
-                return Err(pyo3::exceptions::PyValueError::new_err(format!(
-                    "cos_theta: expected the shape of s {:?}, got {:?}",
-                    a.shape(),
-                    c.shape()
-                )));
-            }
+            same_shape("cos_theta", c.shape(), a.shape(), " (the shape of s)")?;
             let mut d = ArrayD::<f64>::zeros(a.raw_dim());
             let mut g = ArrayD::<f64>::zeros(a.raw_dim());
             let mut h = ArrayD::<f64>::zeros(a.raw_dim());

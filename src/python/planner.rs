@@ -10,7 +10,10 @@
 //! and v_c with +-inf for "no bound" (absent bounds: the default box around each problem's
 //! surface, [`default_box`]).
 
-use super::convert::{any_array, detached, rows, to_py, vector};
+use super::convert::{
+    any_array, batch_size, bound_vector, detached, finite_scalar, linear_rows, one_or_batch, pair,
+    point_sets, rows, to_py, vector,
+};
 use super::depth::PyDepthNet;
 use crate::kinematics::check_correspondences;
 use crate::planner::problem::{default_box, fix_z_row};
@@ -357,49 +360,15 @@ impl Default for PyConstraints {
     }
 }
 
-/// A (3,) bound vector: NaN rejected, +-inf allowed (no bound), naming `arg`.
-fn bound3(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<[f64; 3]> {
-    let a = any_array(arg, obj)?;
-    let v = a.as_array();
-    if v.ndim() != 1 || v.len() != 3 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (3,), got {:?}",
-            v.shape()
-        )));
-    }
-    let out = [v[0], v[1], v[2]];
-    if out.iter().any(|x| x.is_nan()) {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: contains NaN (use +-inf for no bound)"
-        )));
-    }
-    Ok(out)
-}
-
-/// The two items of a pair argument, or a ValueError saying what was expected.
-fn pair<'py>(
-    arg: &str,
-    what: &str,
-    obj: &Bound<'py, PyAny>,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let bad = || PyValueError::new_err(format!("{arg}: expected {what}"));
-    if obj.is_instance_of::<PyString>() || obj.len().map_err(|_| bad())? != 2 {
-        return Err(bad());
-    }
-    Ok((
-        obj.get_item(0).map_err(|_| bad())?,
-        obj.get_item(1).map_err(|_| bad())?,
-    ))
-}
-
 fn bounds_pair(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<Bounds3> {
     if obj.is_none() {
         return Ok(None);
     }
     let (lo, hi) = pair(arg, "a (lower, upper) pair of 3-vectors", obj)?;
+    let (lo_arg, hi_arg) = (format!("{arg} lower"), format!("{arg} upper"));
     Ok(Some((
-        bound3(&format!("{arg} lower"), &lo)?,
-        bound3(&format!("{arg} upper"), &hi)?,
+        bound_vector::<3>(&lo_arg, &any_array(&lo_arg, &lo)?)?,
+        bound_vector::<3>(&hi_arg, &any_array(&hi_arg, &hi)?)?,
     )))
 }
 
@@ -409,44 +378,10 @@ fn rows_pair(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<Option<Rows>> {
         return Ok(None);
     }
     let (a, b) = pair(arg, "an (A, b) pair with A (k, 6) and b (k,)", obj)?;
-    let a = any_array(&format!("{arg} A"), &a)?;
-    let b = any_array(&format!("{arg} b"), &b)?;
-    let (av, bv) = (a.as_array(), b.as_array());
-    let k = match av.shape() {
-        [6] => 1,
-        [k, 6] => *k,
-        sh => {
-            return Err(PyValueError::new_err(format!(
-                "{arg} A: expected (k, 6), got {sh:?}"
-            )))
-        }
-    };
-    let bs: Vec<f64> = match bv.shape() {
-        [] if k == 1 => vec![bv.iter().copied().next().unwrap_or(f64::NAN)],
-        [n] if *n == k => bv.iter().copied().collect(),
-        sh => {
-            return Err(PyValueError::new_err(format!(
-                "{arg} b: expected ({k},) to match A, got {sh:?}"
-            )))
-        }
-    };
-    let flat: Vec<f64> = av.iter().copied().collect();
-    finite_rows(arg, &flat, bs).map(Some)
-}
-
-/// (A_i, b_i) pairs from A's row-major entries and b, each finite, naming `arg` and the row.
-fn finite_rows(arg: &str, a: &[f64], b: impl IntoIterator<Item = f64>) -> PyResult<Rows> {
-    let mut out = Vec::with_capacity(a.len() / 6);
-    for (i, (r, bi)) in a.chunks_exact(6).zip(b).enumerate() {
-        let row = [r[0], r[1], r[2], r[3], r[4], r[5]];
-        if row.iter().any(|x| !x.is_finite()) || !bi.is_finite() {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: row {i} holds a non-finite value"
-            )));
-        }
-        out.push((row, bi));
-    }
-    Ok(out)
+    let (a_arg, b_arg) = (format!("{arg} A"), format!("{arg} b"));
+    let a = any_array(&a_arg, &a)?;
+    let b = any_array(&b_arg, &b)?;
+    linear_rows(&a_arg, &a, &b_arg, &b, true).map(Some)
 }
 
 fn center_z(obj: &Bound<'_, PyAny>) -> PyResult<CenterZ> {
@@ -463,13 +398,10 @@ fn center_z(obj: &Bound<'_, PyAny>) -> PyResult<CenterZ> {
             )))
         };
     }
-    let z = real("center_z", obj)?;
-    if !z.is_finite() {
-        return Err(PyValueError::new_err(format!(
-            "center_z: must be finite, got {z}"
-        )));
-    }
-    Ok(CenterZ::Fixed(z))
+    Ok(CenterZ::Fixed(finite_scalar(
+        "center_z",
+        real("center_z", obj)?,
+    )?))
 }
 
 impl PyConstraints {
@@ -918,29 +850,6 @@ fn plan<'py>(
     PyPlanResult::new(py, res, iterates)
 }
 
-/// (N, M, 3) or (M, 3) as N point sets (shapes checked here, finiteness in Problem::new).
-fn point_sets(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<Vec<[f64; 3]>>> {
-    let v = a.as_array();
-    match v.ndim() {
-        2 => Ok(vec![rows(arg, a)?.into_owned()]),
-        3 => {
-            let sh = v.shape();
-            if sh[2] != 3 || sh[1] == 0 {
-                return Err(PyValueError::new_err(format!(
-                    "{arg}: expected (N, M, 3) with M >= 1, got {sh:?}"
-                )));
-            }
-            Ok(v.outer_iter()
-                .map(|set| set.outer_iter().map(|r| [r[0], r[1], r[2]]).collect())
-                .collect())
-        }
-        _ => Err(PyValueError::new_err(format!(
-            "{arg}: expected (M, 3) or (N, M, 3), got {:?}",
-            v.shape()
-        ))),
-    }
-}
-
 fn pick(len: usize, i: usize) -> usize {
     if len == 1 {
         0
@@ -965,44 +874,12 @@ fn plan_many<'py>(
 ) -> PyResult<Vec<PyPlanResult>> {
     let ps = point_sets("pre_points", &any_array("pre_points", pre_points)?)?;
     let ts = point_sets("targets", &any_array("targets", targets)?)?;
-    let x0a = any_array("x0", x0)?;
-    let xv = x0a.as_array();
-    let xs: Vec<[f64; 6]> = match xv.shape() {
-        [6] => vec![vector::<6>("x0", &x0a)?],
-        [_, 6] => {
-            let mut out = Vec::new();
-            for (i, r) in xv.outer_iter().enumerate() {
-                let x = [r[0], r[1], r[2], r[3], r[4], r[5]];
-                if x.iter().any(|v| !v.is_finite()) {
-                    return Err(PyValueError::new_err(format!(
-                        "x0: row {i} holds a non-finite value"
-                    )));
-                }
-                out.push(x);
-            }
-            out
-        }
-        sh => {
-            return Err(PyValueError::new_err(format!(
-                "x0: expected (6,) or (N, 6), got {sh:?}"
-            )))
-        }
-    };
-    let n = [ps.len(), ts.len(), xs.len()]
-        .into_iter()
-        .max()
-        .unwrap_or(1);
-    for (arg, len) in [
+    let xs = one_or_batch::<6>("x0", &any_array("x0", x0)?)?;
+    let n = batch_size(&[
         ("pre_points", ps.len()),
         ("targets", ts.len()),
         ("x0", xs.len()),
-    ] {
-        if len != 1 && len != n {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: batch size {len} does not match the batch size {n} of the other arguments"
-            )));
-        }
-    }
+    ])?;
     let st = settings
         .as_ref()
         .map(|s| s.get().inner.clone())
@@ -1046,49 +923,6 @@ fn plan_many<'py>(
 // ----------------------------------------------------------------------------------------
 // damped_step (tests of the QP step)
 
-/// (k, 6) rows and (k,) offsets, finite, naming `arg`.
-fn explicit_rows(
-    arg: &str,
-    a: &PyReadonlyArrayDyn<'_, f64>,
-    b: &PyReadonlyArrayDyn<'_, f64>,
-) -> PyResult<Rows> {
-    let (av, bv) = (a.as_array(), b.as_array());
-    let k = match av.shape() {
-        [k, 6] => *k,
-        sh => {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: expected (k, 6), got {sh:?}"
-            )))
-        }
-    };
-    if bv.shape() != [k] {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected ({k},) to match its matrix, got {:?}",
-            bv.shape()
-        )));
-    }
-    let flat: Vec<f64> = av.iter().copied().collect();
-    finite_rows(arg, &flat, bv.iter().copied())
-}
-
-/// A (6,) bound vector: NaN rejected, +-inf allowed.
-fn bound6(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<[f64; 6]> {
-    let v = a.as_array();
-    if v.shape() != [6] {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (6,), got {:?}",
-            v.shape()
-        )));
-    }
-    let out = [v[0], v[1], v[2], v[3], v[4], v[5]];
-    if out.iter().any(|x| x.is_nan()) {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: contains NaN (use +-inf for no bound)"
-        )));
-    }
-    Ok(out)
-}
-
 /// damped_step(pre_points, targets, net, x, lower, upper, eq_a, eq_b, ineq_a, ineq_b, lam) -> dict
 /// The free-mode QP step of one iteration for an explicit damping (exposed for tests).
 #[pyfunction]
@@ -1110,11 +944,11 @@ fn damped_step<'py>(
     let pts = rows("pre_points", &pre_points)?;
     let tgs = rows("targets", &targets)?;
     let xv = vector::<6>("x", &x)?;
-    let eq = explicit_rows("equality", &eq_a, &eq_b)?;
-    let ineq = explicit_rows("inequalities", &ineq_a, &ineq_b)?;
+    let eq = linear_rows("eq_a", &eq_a, "eq_b", &eq_b, false)?;
+    let ineq = linear_rows("ineq_a", &ineq_a, "ineq_b", &ineq_b, false)?;
     let cons = Constraints::new(
-        bound6("lower", &lower)?,
-        bound6("upper", &upper)?,
+        bound_vector::<6>("lower", &lower)?,
+        bound_vector::<6>("upper", &upper)?,
         &eq,
         &ineq,
     )

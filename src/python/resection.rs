@@ -3,39 +3,15 @@
 //! as in the spec's files) with the grid as (x0, y0, dx, dy); `cavityplan.resection` checks
 //! and converts them.
 
-use super::convert::{detached, rows};
+use super::convert::{array2, detached, equal_lengths, map2, rows, same_shape};
 use super::depth::PyDepthNet;
 use crate::depth::DepthNet;
 use crate::resection::plan::{plan, Problem, Settings};
 use crate::resection::{compose, height_map, Grid, Params, Shot};
-use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyArray2, PyReadonlyArrayDyn};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-
-/// A C-contiguous (ny, nx) float64 array as a flat row-major slice.
-pub fn map2<'a>(
-    arg: &str,
-    a: &'a PyReadonlyArrayDyn<'_, f64>,
-) -> PyResult<(&'a [f64], usize, usize)> {
-    let sh = a.shape();
-    if sh.len() != 2 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected a (ny, nx) array, got {} dimensions",
-            sh.len()
-        )));
-    }
-    if !a.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected a C-contiguous float64 array"
-        )));
-    }
-    let s = a
-        .as_slice()
-        .map_err(|_| PyValueError::new_err(format!("{arg}: not contiguous")))?;
-    Ok((s, sh[0], sh[1]))
-}
 
 pub fn shots_from(
     centers: &PyReadonlyArrayDyn<'_, f64>,
@@ -47,14 +23,14 @@ pub fn shots_from(
     }
     let c = rows("centers", centers)?;
     let d = rows("directions", directions)?;
-    if c.len() != models.len() || d.len() != models.len() {
-        return Err(PyValueError::new_err(format!(
-            "shots: {} centres, {} incident vectors and {} model indices",
-            c.len(),
-            d.len(),
-            models.len()
-        )));
-    }
+    equal_lengths(
+        "shots",
+        &[
+            ("centers", c.len()),
+            ("directions", d.len()),
+            ("models", models.len()),
+        ],
+    )?;
     let mut out = Vec::with_capacity(models.len());
     for k in 0..models.len() {
         if models[k] < 0 {
@@ -91,7 +67,7 @@ fn predict_shots<'py>(
     models: Vec<i64>,
     nets: Vec<PyRef<'py, PyDepthNet>>,
 ) -> PyResult<Predicted<'py>> {
-    let (zs, ny, nx) = map2("surface", &z)?;
+    let (zs, ny, nx) = map2("z", &z)?;
     let shots = shots_from(&centers, &directions, &models)?;
     let nets = nets_from(&nets);
     let (out, hits, side) = detached(py, move || {
@@ -108,11 +84,9 @@ fn predict_shots<'py>(
         Ok((hm, hits, c.max_sideways))
     })?;
     let n = models.len();
-    let a = Array2::from_shape_vec((ny, nx), out)
-        .map_err(|e| PyValueError::new_err(format!("predict_shots: {e}")))?;
-    let h = Array2::from_shape_vec((n, 3), hits)
-        .map_err(|e| PyValueError::new_err(format!("predict_shots: {e}")))?;
-    Ok((a.into_pyarray(py), h.into_pyarray(py), side))
+    let a = array2(py, "predict_shots", (ny, nx), out)?;
+    let h = array2(py, "predict_shots", (n, 3), hits)?;
+    Ok((a, h, side))
 }
 
 /// Reach radius (mm) of a depth model: beyond it a shot leaves the surface alone.
@@ -144,21 +118,13 @@ fn plan_resection<'py>(
     reseat_passes: usize,
     ftol: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let (zs, ny, nx) = map2("surface", &z)?;
+    let (zs, ny, nx) = map2("z", &z)?;
     let (ts, tny, tnx) = map2("target", &target)?;
-    if (tny, tnx) != (ny, nx) {
-        return Err(PyValueError::new_err(format!(
-            "target: expected ({ny}, {nx}) on the surface grid, got ({tny}, {tnx})"
-        )));
-    }
+    same_shape("target", &[tny, tnx], &[ny, nx], " (the shape of z)")?;
     let fs = match &floor {
         Some(f) => {
             let (fs, fny, fnx) = map2("floor", f)?;
-            if (fny, fnx) != (ny, nx) {
-                return Err(PyValueError::new_err(format!(
-                    "floor: expected ({ny}, {nx}) on the surface grid, got ({fny}, {fnx})"
-                )));
-            }
+            same_shape("floor", &[fny, fnx], &[ny, nx], " (the shape of z)")?;
             Some(fs)
         }
         None => None,
@@ -201,15 +167,12 @@ fn plan_resection<'py>(
         centers.extend_from_slice(&s.center);
         models.push(s.shot.model);
     }
-    let arr = |v: Vec<f64>, r: usize, c: usize| {
-        Array2::from_shape_vec((r, c), v)
-            .map_err(|e| PyValueError::new_err(format!("plan_resection: {e}")))
-    };
-    d.set_item("axis_points", arr(axis, n, 3)?.into_pyarray(py))?;
-    d.set_item("directions", arr(dirs, n, 3)?.into_pyarray(py))?;
-    d.set_item("centers", arr(centers, n, 3)?.into_pyarray(py))?;
+    let arr = |v: Vec<f64>, r: usize, c: usize| array2(py, "plan_resection", (r, c), v);
+    d.set_item("axis_points", arr(axis, n, 3)?)?;
+    d.set_item("directions", arr(dirs, n, 3)?)?;
+    d.set_item("centers", arr(centers, n, 3)?)?;
     d.set_item("models", models)?;
-    d.set_item("predicted", arr(r.predicted, ny, nx)?.into_pyarray(py))?;
+    d.set_item("predicted", arr(r.predicted, ny, nx)?)?;
     d.set_item("status", r.status.name())?;
     d.set_item("success", r.success)?;
     d.set_item("message", r.message)?;

@@ -1,10 +1,10 @@
 //! Binding of [`crate::surface::min_cost_paths`].
 
-use super::convert::{c_order, detached, per_image_len, stack_shape};
+use super::convert::{
+    array2, array3, c_order, detached, non_negative, per_image_len, same_shape, stack_shape,
+};
 use crate::surface::{min_cost_paths, surface_cost, CostImage, CostSettings, Prior};
-use numpy::ndarray::{Array2, Array3};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::exceptions::PyValueError;
+use numpy::{PyArray2, PyArray3, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
 fn contiguous<'a>(arg: &str, a: &'a PyReadonlyArrayDyn<'_, f32>) -> PyResult<&'a [f32]> {
@@ -28,14 +28,7 @@ fn surface_paths<'py>(
     let j = contiguous("jump_costs", &jump_costs)?;
     let p = match &prior {
         Some(a) => {
-            if a.as_array().shape() != [sh[0], sh[2]] {
-                return Err(PyValueError::new_err(format!(
-                    "prior: expected ({}, {}), got {:?}",
-                    sh[0],
-                    sh[2],
-                    a.as_array().shape()
-                )));
-            }
+            same_shape("prior", a.shape(), &[sh[0], sh[2]], "")?;
             Some(contiguous("prior", a)?)
         }
         None => None,
@@ -49,9 +42,7 @@ fn surface_paths<'py>(
         });
         min_cost_paths(c, shape, j, pr, parallel)
     })?;
-    let out = Array2::from_shape_vec((shape[0], shape[2]), rows)
-        .map_err(|e| PyValueError::new_err(format!("surface_paths: {e}")))?;
-    Ok(out.into_pyarray(py))
+    array2(py, "surface_paths", (shape[0], shape[2]), rows)
 }
 
 /// The robust detector's cost stack (n, rows, cols) float32 from smoothed B-scans.
@@ -83,12 +74,7 @@ fn surface_cost_stack<'py>(
     ] {
         per_image_len(name, len, n)?;
     }
-    if let Some(i) = pd.iter().position(|&p| p < 0) {
-        return Err(PyValueError::new_err(format!(
-            "pad: entry {i} is negative ({})",
-            pd[i]
-        )));
-    }
+    non_negative("pad", pd)?;
     let settings = CostSettings {
         step_weight,
         step_window,
@@ -107,9 +93,7 @@ fn surface_cost_stack<'py>(
             .collect();
         surface_cost(&ims, rows, cols, &settings, parallel)
     })?;
-    let arr = Array3::from_shape_vec((n, rows, cols), out)
-        .map_err(|e| PyValueError::new_err(format!("surface_cost_stack: {e}")))?;
-    Ok(arr.into_pyarray(py))
+    array3(py, "surface_cost_stack", (n, rows, cols), out)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

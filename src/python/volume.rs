@@ -1,54 +1,21 @@
 //! Bindings of [`crate::volume`]: the laser plane, depth fields and the volumetric metrics.
 
-use super::convert::{detached, guard, points, to_py, vector};
+use super::convert::{
+    array2, detached, finite_rows, finite_scalar, guard, index_rows, matrix, points, rows_array,
+    to_py, vector,
+};
 use super::depth::PyDepthNet;
 use crate::volume::{
     self, DepthField, GridField, LaserPlane, Profile, RadialField, VolumeSettings,
 };
-use numpy::ndarray::{Array1, Array2};
+use numpy::ndarray::Array1;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArrayDyn};
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 type Arr1<'py> = Bound<'py, PyArray1<f64>>;
 type Arr2<'py> = Bound<'py, PyArray2<f64>>;
-
-/// An (N, 2) float64 array as rows; checks shape and finiteness, naming `arg` (N may be 0).
-fn points2(arg: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 2]>> {
-    let v = a.as_array();
-    let sh = v.shape();
-    if sh.len() != 2 || sh[1] != 2 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (N, 2), got {sh:?}"
-        )));
-    }
-    let mut out = Vec::with_capacity(sh[0]);
-    for (k, row) in v.outer_iter().enumerate() {
-        let p = [row[0], row[1]];
-        if !(p[0].is_finite() && p[1].is_finite()) {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: row {k} holds a non-finite value {p:?}"
-            )));
-        }
-        out.push(p);
-    }
-    Ok(out)
-}
-
-fn rows3<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Arr2<'py>> {
-    let n = v.len();
-    Array2::from_shape_vec((n, 3), v.into_iter().flatten().collect())
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| PyRuntimeError::new_err(e.to_string()))
-}
-
-fn rows2<'py>(py: Python<'py>, v: Vec<[f64; 2]>) -> PyResult<Arr2<'py>> {
-    let n = v.len();
-    Array2::from_shape_vec((n, 2), v.into_iter().flatten().collect())
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| PyRuntimeError::new_err(e.to_string()))
-}
 
 /// The laser incident plane through `center` normal to `direction` (see `cavityplan.laser_plane`).
 #[pyclass(name = "LaserPlane", module = "cavityplan._core", frozen)]
@@ -99,7 +66,7 @@ impl PyLaserPlane {
             let r = inner.to_plane(&p);
             volume::check_rows("points", &r).map(|_| r)
         })?;
-        rows2(py, out)
+        rows_array(py, "to_plane", out)
     }
     /// to_world(uw (N,2), along) -> (N,3)
     #[pyo3(signature = (uw, along = 0.0))]
@@ -109,18 +76,14 @@ impl PyLaserPlane {
         uw: PyReadonlyArrayDyn<'py, f64>,
         along: f64,
     ) -> PyResult<Arr2<'py>> {
-        let q = points2("uw", &uw)?;
-        if !along.is_finite() {
-            return Err(PyValueError::new_err(format!(
-                "along: must be finite, got {along}"
-            )));
-        }
+        let q = finite_rows::<2>("uw", &uw)?;
+        finite_scalar("along", along)?;
         let inner = self.inner;
         let out = detached(py, || {
             let r = inner.to_world(&q, along);
             volume::check_rows("uw", &r).map(|_| r)
         })?;
-        rows3(py, out)
+        rows_array(py, "to_world", out)
     }
 }
 
@@ -186,16 +149,7 @@ impl PyDepthField {
         step: f64,
     ) -> PyResult<Self> {
         guard(|| {
-            let v = values.as_array();
-            if v.ndim() != 2 {
-                return Err(PyValueError::new_err(format!(
-                    "values: expected a 2-D (rows, cols) array, got shape {:?}",
-                    v.shape()
-                )));
-            }
-            let (rows, cols) = (v.shape()[0], v.shape()[1]);
-            // Row-major copy: values[i, j] -> flat i * cols + j, whatever the strides.
-            let flat: Vec<f64> = v.iter().copied().collect();
+            let (flat, rows, cols) = matrix("values", &values)?;
             let o = vector::<2>("origin", &origin)?;
             let g = GridField::new(flat, rows, cols, o, step).map_err(to_py)?;
             Ok(PyDepthField {
@@ -217,7 +171,7 @@ impl PyDepthField {
         py: Python<'py>,
         uw: PyReadonlyArrayDyn<'py, f64>,
     ) -> PyResult<Arr1<'py>> {
-        let q = points2("uw", &uw)?;
+        let q = finite_rows::<2>("uw", &uw)?;
         let f = &self.inner;
         let out = detached(py, || Ok(volume::evaluate(f, &q)))?;
         Ok(Array1::from(out).into_pyarray(py))
@@ -307,26 +261,10 @@ fn rasterize<'py>(
     cols: usize,
     fill: f64,
 ) -> PyResult<Arr2<'py>> {
-    let p = points2("points", &points)?;
+    let p = finite_rows::<2>("points", &points)?;
     let d = super::convert::vec1("depth", &depth)?;
     let o = vector::<2>("origin", &origin)?;
-    let t = triangles.as_array();
-    if t.ndim() != 2 || t.shape()[1] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "triangles: expected (T, 3), got {:?}",
-            t.shape()
-        )));
-    }
-    let mut tris = Vec::with_capacity(t.shape()[0]);
-    for (k, row) in t.outer_iter().enumerate() {
-        let mut tri = [0usize; 3];
-        for (x, &i) in tri.iter_mut().zip(row.iter()) {
-            *x = usize::try_from(i).map_err(|_| {
-                PyValueError::new_err(format!("triangles: row {k} has a negative index {i}"))
-            })?;
-        }
-        tris.push(tri);
-    }
+    let tris = index_rows::<3>("triangles", &triangles)?;
     if rows.checked_mul(cols).is_none_or(|n| n > 100_000_000) {
         return Err(PyValueError::new_err(format!(
             "rows, cols: grid of {rows} x {cols} nodes is too large"
@@ -335,9 +273,7 @@ fn rasterize<'py>(
     let v = detached(py, || {
         volume::rasterize(&p, &d, &tris, o, step, rows, cols, fill)
     })?;
-    Array2::from_shape_vec((rows, cols), v)
-        .map(|a| a.into_pyarray(py))
-        .map_err(|e| PyRuntimeError::new_err(e.to_string()))
+    array2(py, "rasterize", (rows, cols), v)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
