@@ -87,7 +87,7 @@ def test_steady_state_law_closed_form_gaussian():
     shot = ph.Shot(56.0, 56.0, t, tissue.effective_length(t), tissue.threshold_fluence(t), beam, 0.0)
     laser = replace(ph.LASER, coupling=0.03)
     g = np.arange(-1.6, 1.6001, 0.01)
-    plane = PlaneSurface([0, 0, 0], [0, 0, 1.0])
+    plane = PlaneSurface.through([0, 0, 0], [0, 0, 1.0])
     d, _ = ph.ablation_depth(np.random.default_rng(0), tissue, shot, plane, np.zeros(3), np.array([0, 0, -1.0]), g, g, laser=laser, law="steady")
     X, Y = np.meshgrid(g, g)
     f = 0.03 * 56.0 * ph.fresnel_transmission(1.0) * 2 / (math.pi * 0.25) * np.exp(-2 * (X**2 + Y**2) / 0.25)

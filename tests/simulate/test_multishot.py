@@ -125,7 +125,7 @@ def test_second_shot_at_one_place_cuts_deeper_but_less_than_twice_on_the_walls()
 
 def test_a_shot_on_a_sloped_wall_ablates_less_than_on_a_flat_surface():
     flat = _flat()
-    slope = _plane_map(PlaneSurface([0, 0, 0], [math.sin(math.radians(40)), 0, math.cos(math.radians(40))]))
+    slope = _plane_map(PlaneSurface.through([0, 0, 0], [math.sin(math.radians(40)), 0, math.cos(math.radians(40))]))
     s = SimShot([0, 0, 0], [0, 0, -1], "agar-1.5-mid")
     on_flat = fire_shots(flat, [s], seed=4)
     on_slope = fire_shots(slope, [s], seed=4)

@@ -209,7 +209,7 @@ def test_post_surface_inverts_forward_kinematics():
     X, Y = np.meshgrid(g, g)
     depth = 0.6 * np.exp(-(X**2 + (Y / 0.9) ** 2) / 0.3)
     depth[depth < 1e-3] = 0.0
-    plane = PlaneSurface([0, 0, 0.02], [0.02, -0.01, 1.0])
+    plane = PlaneSurface.through([0, 0, 0.02], [0.02, -0.01, 1.0])
     t = Truth(np.array([0, 0, plane.z(0, 0)]), v, plane, depth, g[0], g[0], 0.01)
     rng = np.random.default_rng(1)
     px, py = rng.uniform(-1.0, 1.0, (2, 400))
@@ -225,7 +225,7 @@ def test_post_surface_is_first_interface_under_an_overhang():
     X, Y = np.meshgrid(g, g)
     # Steep super-Gaussian walls: |v_xy| |grad d| > 1 on the far side (an overhang).
     depth = 0.8 * np.clip(1 - (np.hypot(X, Y) / 0.6) ** 6, 0, None)
-    plane = PlaneSurface([0, 0, 0], [0, 0, 1.0])
+    plane = PlaneSurface.through([0, 0, 0], [0, 0, 1.0])
     t = Truth(np.zeros(3), v, plane, depth, g[0], g[0], 0.01)
     xs = np.linspace(-0.7, 1.1, 61)
     z = t.post_surface_z(xs, np.zeros_like(xs))
@@ -301,7 +301,7 @@ def test_blow_off_law_closed_form_gaussian():
     shot = _plain_shot(tissue)
     g = np.arange(-1.6, 1.6001, 0.01)
     v = np.array([0.0, 0.0, -1.0])
-    plane = PlaneSurface([0, 0, 0], [0, 0, 1.0])
+    plane = PlaneSurface.through([0, 0, 0], [0, 0, 1.0])
     d, info = ph.ablation_depth(np.random.default_rng(0), tissue, shot, plane, np.zeros(3), v, g, g)
     X, Y = np.meshgrid(g, g)
     p0 = 2 / (math.pi * 0.5**2)
@@ -317,7 +317,7 @@ def test_obliquity_stretches_footprint_and_reduces_fluence():
     tissue = _plain_tissue()
     shot = _plain_shot(tissue)
     g = np.arange(-1.6, 1.6001, 0.01)
-    plane = PlaneSurface([0, 0, 0], [0, 0, 1.0])
+    plane = PlaneSurface.through([0, 0, 0], [0, 0, 1.0])
     th = math.radians(30)
     d0, _ = ph.ablation_depth(np.random.default_rng(0), tissue, shot, plane, np.zeros(3), np.array([0, 0, -1.0]), g, g)
     d1, _ = ph.ablation_depth(np.random.default_rng(0), tissue, shot, plane, np.zeros(3), np.array([math.sin(th), 0, -math.cos(th)]), g, g)
@@ -407,7 +407,7 @@ def test_impossible_parameters(tmp_path):
     weak = _plain_shot(_plain_tissue(), energy=0.02)
     g = np.arange(-1, 1.001, 0.02)
     with pytest.raises(ValueError, match="threshold"):
-        ph.ablation_depth(np.random.default_rng(0), _plain_tissue(), weak, PlaneSurface([0, 0, 0], [0, 0, 1]), np.zeros(3), np.array([0, 0, -1.0]), g, g)
+        ph.ablation_depth(np.random.default_rng(0), _plain_tissue(), weak, PlaneSurface.through([0, 0, 0], [0, 0, 1]), np.zeros(3), np.array([0, 0, -1.0]), g, g)
 
 
 def test_refuses_non_empty_output(tmp_path):

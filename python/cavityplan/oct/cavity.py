@@ -13,12 +13,11 @@ world mm).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
-from ..geometry import curvature_is_significant, surface_kind
+from ..geometry import PlaneSurface, QuadricSurface, curvature_is_significant, surface_kind
 
 __all__ = ["PlaneSurface", "QuadricSurface", "QuadraticSurface", "fit_pre_surface", "roi_mask", "segment_cavity"]
 
@@ -29,81 +28,6 @@ def _design(kind: str, x: np.ndarray, y: np.ndarray, x0: float, y0: float) -> np
     if kind == "plane":
         return np.column_stack([one, u, v])
     return np.column_stack([one, u, v, u * u, u * v, v * v])
-
-
-@dataclass(frozen=True)
-class PlaneSurface:
-    """z = c0 + c1 (x - x0) + c2 (y - y0); ``normal`` is the unit normal with positive z.
-
-    ``point`` is the fitted surface point above (x0, y0) (the centroid of the fitting points),
-    ``sigma`` the robust residual scale (mm) and ``n_inliers`` the points of the final fit.
-    """
-
-    coef: np.ndarray
-    x0: float
-    y0: float
-    sigma: float
-    n_inliers: int
-    kind: str = "plane"
-
-    @property
-    def point(self) -> np.ndarray:
-        return np.array([self.x0, self.y0, self.coef[0]])
-
-    @property
-    def normal(self) -> np.ndarray:
-        n = np.array([-self.coef[1], -self.coef[2], 1.0])
-        return n / np.linalg.norm(n)
-
-    def z(self, x, y) -> np.ndarray:
-        """Height of the surface above (x, y), broadcasting, mm."""
-        x = np.asarray(x, dtype=np.float64)
-        y = np.asarray(y, dtype=np.float64)
-        return self.coef[0] + self.coef[1] * (x - self.x0) + self.coef[2] * (y - self.y0)
-
-    def normal_at(self, x, y) -> np.ndarray:
-        """Unit upward normal at (x, y): (..., 3)."""
-        shape = np.broadcast(np.asarray(x), np.asarray(y)).shape
-        return np.broadcast_to(self.normal, shape + (3,)).copy()
-
-    def depth_below(self, points) -> np.ndarray:
-        """Distance of points (N, 3) below the surface along its normal (positive = below), mm."""
-        p = np.asarray(points, dtype=np.float64)
-        return -(p - self.point) @ self.normal
-
-    def to_dict(self) -> dict:
-        return {"kind": self.kind, "coef": self.coef.tolist(), "x0": self.x0, "y0": self.y0, "sigma": self.sigma, "n_inliers": self.n_inliers, "point": self.point.tolist(), "normal": self.normal.tolist()}
-
-
-@dataclass(frozen=True)
-class QuadricSurface(PlaneSurface):
-    """z = c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2 with u = x - x0, v = y - y0.
-
-    ``point`` and ``normal`` are those at (x0, y0); :meth:`normal_at` gives the local normal.
-    """
-
-    kind: str = "quadric"
-
-    def z(self, x, y) -> np.ndarray:
-        u = np.asarray(x, dtype=np.float64) - self.x0
-        v = np.asarray(y, dtype=np.float64) - self.y0
-        c = self.coef
-        return c[0] + c[1] * u + c[2] * v + c[3] * u * u + c[4] * u * v + c[5] * v * v
-
-    def normal_at(self, x, y) -> np.ndarray:
-        u = np.asarray(x, dtype=np.float64) - self.x0
-        v = np.asarray(y, dtype=np.float64) - self.y0
-        c = self.coef
-        dzdx = c[1] + 2 * c[3] * u + c[4] * v
-        dzdy = c[2] + c[4] * u + 2 * c[5] * v
-        n = np.stack(np.broadcast_arrays(-dzdx, -dzdy, np.ones_like(dzdx)), axis=-1)
-        return n / np.linalg.norm(n, axis=-1, keepdims=True)
-
-    def depth_below(self, points) -> np.ndarray:
-        """Approximate normal distance below the surface: vertical gap times the local normal's z."""
-        p = np.asarray(points, dtype=np.float64)
-        gap = self.z(p[:, 0], p[:, 1]) - p[:, 2]
-        return gap * self.normal_at(p[:, 0], p[:, 1])[:, 2]
 
 
 #: The class's name before the one vocabulary (kept for old imports).

@@ -12,41 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry import PlaneSurface
+
 __all__ = ["HeightMapSurface", "PlaneSurface", "bilinear", "bilinear_padded", "curved_surface", "tilted_plane", "zero_pad"]
-
-
-@dataclass(frozen=True)
-class PlaneSurface:
-    """The plane through ``point`` (3,) with unit upward ``normal`` (3,), n_z > 0."""
-
-    point: np.ndarray
-    normal: np.ndarray
-    kind: str = field(default="plane", init=False)
-
-    def __post_init__(self):
-        p = np.asarray(self.point, dtype=np.float64).reshape(3)
-        n = np.asarray(self.normal, dtype=np.float64).reshape(3)
-        norm = float(np.linalg.norm(n))
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(n))):
-            raise ValueError(f"plane: point and normal must be finite, got {p}, {n}")
-        if norm == 0.0 or n[2] / norm < 0.05:
-            raise ValueError(f"plane normal: must point up (n_z > 0) and not be near-vertical, got {n}")
-        object.__setattr__(self, "point", p)
-        object.__setattr__(self, "normal", n / norm)
-
-    def z(self, x, y) -> np.ndarray:
-        """Height of the plane above (x, y), mm; broadcasts."""
-        n, p = self.normal, self.point
-        return p[2] - (n[0] * (np.asarray(x) - p[0]) + n[1] * (np.asarray(y) - p[1])) / n[2]
-
-    def gradient(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        """(dz/dx, dz/dy), constant for a plane, broadcast to the shape of x, y."""
-        shape = np.broadcast(np.asarray(x), np.asarray(y)).shape
-        n = self.normal
-        return np.full(shape, -n[0] / n[2]), np.full(shape, -n[1] / n[2])
-
-    def to_json(self) -> dict:
-        return {"kind": "plane", "point_mm": [float(v) for v in self.point], "normal": [float(v) for v in self.normal]}
 
 
 @dataclass(frozen=True)
@@ -173,7 +141,7 @@ def tilted_plane(rng: np.random.Generator, max_tilt_deg: float = 2.5, z0: float 
     tilt = math.radians(rng.uniform(min_tilt_deg, max_tilt_deg))
     az = rng.uniform(0.0, 2 * math.pi) if azimuth is None else float(azimuth)
     n = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
-    return PlaneSurface(np.array([0.0, 0.0, z0]), n)
+    return PlaneSurface.through(np.array([0.0, 0.0, z0]), n)
 
 
 CURVED_KINDS = ("dome", "bowl", "cylinder", "wave")

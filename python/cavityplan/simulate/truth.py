@@ -288,7 +288,7 @@ def read_truth(scan_dir) -> Truth:
     kind = ps.get("kind")
     if kind == "plane":
         try:
-            surf = PlaneSurface(_vec(file, ps, "point_mm"), _vec(file, ps, "normal"))
+            surf = PlaneSurface.through(_vec(file, ps, "point_mm"), _vec(file, ps, "normal"))
         except ValueError as exc:
             raise _err(file, f"pre_surface: {exc}") from None
     elif kind == "height_map":
