@@ -35,6 +35,19 @@ from pathlib import Path
 import numpy as np
 
 
+def _fields(text: str) -> dict:
+    """``name=value,name=value`` -> StudySettings keyword arguments (values as Python literals)."""
+    import ast
+
+    out = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        k, sep, v = part.partition("=")
+        if not sep:
+            raise SystemExit(f"--set: expected name=value, got {part!r}")
+        out[k.strip()] = ast.literal_eval(v.strip())
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sets", nargs="+", help="folders written by cavityplan simulate-resection")
@@ -44,6 +57,7 @@ def main(argv=None) -> int:
     ap.add_argument("--prior-shots", action="append", type=float, default=None, help="prior strength(s) of the correction")
     ap.add_argument("--limit", type=int, default=None, help="first N cases of each set")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=None, help="StudySettings fields, name=value[,name=value] (repeatable: one row each)")
     a = ap.parse_args(argv)
     from cavityplan import DepthModel
     from cavityplan.experiments import resection as study
@@ -64,9 +78,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for mm in a.mismatch or ["none"]:
             kind, _, val = mm.partition("=")
-            for method in a.methods:
-                for prior in priors if method in study.CORRECTED else [None]:
-                    st = study.StudySettings(cli_timing=False, **({} if prior is None else {"gain_prior_shots": prior}))
+            for method, prior, extra in [(m, p, e) for e in (a.set or [""]) for m in a.methods for p in (priors if m in study.CORRECTED else [None])]:
+                if True:
+                    st = study.StudySettings(cli_timing=False, **({} if prior is None else {"gain_prior_shots": prior}), **_fields(extra))
                     rows, gains = [], []
                     t0 = time.perf_counter()
                     for ci, case in enumerate(cases):
@@ -91,7 +105,7 @@ def main(argv=None) -> int:
 
                     nv = sum(r["floor_violation_mm3"] > 0 for r in rows)
                     g = f"{np.mean(gains):.3f}" if gains else ""
-                    print(f"| {mm} | {method} | {'' if prior is None else f'{prior:g}'} | {mean('dice'):.4f} | {mean('overcut_mm3'):.4f} | {mean('undercut_mm3'):.4f} | {nv} / {len(rows)} | {g} | {dt:.0f} |", flush=True)
+                    print(f"| {mm} {extra} | {method} | {'' if prior is None else f'{prior:g}'} | {mean('dice'):.4f} | {mean('overcut_mm3'):.4f} | {mean('undercut_mm3'):.4f} | {nv} / {len(rows)} | {g} | {dt:.0f} |", flush=True)
     l1 = os.getloadavg()
     print(f"load average after {l1[0]:.2f} {l1[1]:.2f} {l1[2]:.2f}")
     return 0

@@ -207,8 +207,8 @@ class ResectionPlan:
         The safety margin kept above the floor and where it came from.
     unreachable_mm3
         Target volume below the floor plus margin, left uncut.
-    nit, nfev, insertions, removals, reseats, qp_solves, cost, cost_empty, time_s
-        Counts, the surrogate cost (mm^3) at the plan and for the empty plan, wall time (s).
+    nit, nfev, insertions, removals, reseats, lookaheads, qp_solves, cost, cost_empty, time_s
+        Counts (``lookaheads``: look-ahead insertions kept), the surrogate cost (mm^3) at the plan and for the empty plan, wall time (s).
     phase_s : dict
         Seconds of the core's phases: ``insertion`` (scoring candidates), ``compose``
         (composed predictions), ``evaluate`` (cost and constraints), ``normal_equations``,
@@ -239,6 +239,7 @@ class ResectionPlan:
                 "insertions": self.insertions,
                 "removals": self.removals,
                 "reseats": self.reseats,
+                "lookaheads": self.lookaheads,
                 "qp_solves": self.qp_solves,
                 "cost_mm3": self.cost,
                 "cost_empty_mm3": self.cost_empty,
@@ -276,6 +277,7 @@ def plan_resection(
     refine_iter: int = 3,
     reseat_passes: int = 0,
     ftol: float | None = None,
+    lookahead: int = 0,
 ) -> ResectionPlan:
     """Plans the shots that carve ``target`` out of ``surface`` without crossing ``floor``.
 
@@ -304,6 +306,10 @@ def plan_resection(
         Cost weight of overcut, pseudo-Huber scale (mm), the smallest cost decrease for which a
         shot pays (mm^3; default 1e-3 of the empty plan's cost), the Gauss-Newton iteration
         limit, iterations per insertion, re-seating passes.
+    lookahead : int
+        When no insertion pays on its own, the best candidate of each of the ``lookahead``
+        best models is inserted anyway and the plan refined jointly; one that then pays is kept
+        and the insertion resumes (0: off).
     ftol : float, optional
         Convergence of a joint refinement: an accepted step lowering the cost by less than this
         fraction of it (default: the core's, ``docs/resection-planner.md``).
@@ -350,7 +356,7 @@ def plan_resection(
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"floor_margin_mm: must be finite and >= 0, got {floor_margin_mm!r}")
         source = "set by the caller"
-    for name, v in (("max_shots", max_shots), ("max_iter", max_iter), ("refine_iter", refine_iter), ("reseat_passes", reseat_passes)):
+    for name, v in (("max_shots", max_shots), ("max_iter", max_iter), ("refine_iter", refine_iter), ("reseat_passes", reseat_passes), ("lookahead", lookahead)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
     grid, z = _surface_arrays(surface)
@@ -370,6 +376,7 @@ def plan_resection(
         refine_iter=int(refine_iter),
         reseat_passes=int(reseat_passes),
         ftol=None if ftol is None else float(ftol),
+        lookahead=int(lookahead),
     )
     shots = [
         {"center_mm": [float(v) for v in c], "incident_vector": [float(v) for v in d], "model": int(m)}
@@ -394,6 +401,7 @@ def plan_resection(
         insertions=r["insertions"],
         removals=r["removals"],
         reseats=r["reseats"],
+        lookaheads=r["lookaheads"],
         qp_solves=r["qp_solves"],
         cost=r["cost"],
         cost_empty=r["cost_empty"],

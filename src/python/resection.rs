@@ -124,7 +124,7 @@ fn reach_radius(net: PyRef<'_, PyDepthNet>) -> f64 {
 /// The resection planner (see `crate::resection::plan`). Target and floor are on the surface's
 /// grid (NaN: absent). Returns a dict that `cavityplan.resection` wraps in `ResectionPlan`.
 #[pyfunction]
-#[pyo3(signature = (grid, z, target, floor, nets, *, max_shots, max_tilt_deg, floor_margin, overcut_weight, delta, min_gain, max_iter, refine_iter, reseat_passes, ftol=None))]
+#[pyo3(signature = (grid, z, target, floor, nets, *, max_shots, max_tilt_deg, floor_margin, overcut_weight, delta, min_gain, max_iter, refine_iter, reseat_passes, ftol=None, lookahead=0))]
 #[allow(clippy::too_many_arguments)]
 fn plan_resection<'py>(
     py: Python<'py>,
@@ -143,6 +143,7 @@ fn plan_resection<'py>(
     refine_iter: usize,
     reseat_passes: usize,
     ftol: Option<f64>,
+    lookahead: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let (zs, ny, nx) = map2("surface", &z)?;
     let (ts, tny, tnx) = map2("target", &target)?;
@@ -174,6 +175,7 @@ fn plan_resection<'py>(
         max_iter,
         refine_iter,
         reseat_passes,
+        lookahead,
         ftol: ftol.unwrap_or(Settings::default().ftol),
         ..Settings::default()
     };
@@ -218,6 +220,7 @@ fn plan_resection<'py>(
     d.set_item("insertions", r.insertions)?;
     d.set_item("removals", r.removals)?;
     d.set_item("reseats", r.reseats)?;
+    d.set_item("lookaheads", r.lookaheads)?;
     d.set_item("qp_solves", r.qp_solves)?;
     d.set_item("cost", r.cost)?;
     d.set_item("cost_empty", r.cost_empty)?;

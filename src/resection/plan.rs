@@ -83,6 +83,11 @@ pub struct Settings {
     /// Passes of re-seating (each shot taken out and the best insertion put in its place) after
     /// convergence (each costs about one insertion and a short refinement per shot). Default 0.
     pub reseat_passes: usize,
+    /// Look-ahead insertions when no insertion pays on its own: the best candidate of each of
+    /// the `lookahead` best models is inserted anyway and the plan refined jointly; the first
+    /// that then lowers C by more than `min_gain` is kept and the greedy insertion resumes.
+    /// 0 = off. Default 0.
+    pub lookahead: usize,
     /// Initial trust radius on axis-point moves (mm). Default 0.1.
     pub trust_radius: f64,
     /// Refinement convergence: an accepted step whose relative decrease of C is below `ftol`, or
@@ -105,6 +110,7 @@ impl Default for Settings {
             max_iter: 400,
             refine_iter: 3,
             reseat_passes: 0,
+            lookahead: 0,
             trust_radius: 0.1,
             ftol: 1e-3,
             xtol: 1e-7,
@@ -203,6 +209,8 @@ pub struct PlanOutcome {
     pub insertions: usize,
     pub removals: usize,
     pub reseats: usize,
+    /// Look-ahead insertions kept.
+    pub lookaheads: usize,
     pub qp_solves: usize,
     /// C at the plan and for the empty plan (mm^3).
     pub cost: f64,
@@ -470,17 +478,28 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
 
     /// Best vertical shot to append: (gain, shot) or None.
     fn best_insertion(&mut self, cur: &[f64]) -> Option<(f64, Shot)> {
+        let mut best: Option<(f64, Shot)> = None;
+        for (gain, shot) in self.best_insertions(cur).into_iter().flatten() {
+            if best.map(|(bg, _)| gain > bg).unwrap_or(true) {
+                best = Some((gain, shot));
+            }
+        }
+        best
+    }
+
+    /// The best insertion candidate of every model (None: no admissible candidate).
+    fn best_insertions(&mut self, cur: &[f64]) -> Vec<Option<(f64, Shot)>> {
         let t0 = Instant::now();
         let best = self.best_insertion_inner(cur);
         self.times.insertion += t0.elapsed().as_secs_f64();
         best
     }
 
-    fn best_insertion_inner(&self, cur: &[f64]) -> Option<(f64, Shot)> {
+    fn best_insertion_inner(&self, cur: &[f64]) -> Vec<Option<(f64, Shot)>> {
         let g = &self.g;
         let a = g.dx * g.dy;
         let d = self.s.delta;
-        let mut best: Option<(f64, Shot)> = None;
+        let mut per_model: Vec<Option<(f64, Shot)>> = Vec::with_capacity(self.models.len());
         // The floor check of a candidate: on the current surface, or under the floor guard on
         // its flat lower bound (of the same shots: the last composition).
         let floor_ref: &[f64] = if self.guard && self.guard_z.len() == cur.len() {
@@ -503,8 +522,10 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             })
             .collect();
         for (m, model) in self.models.iter().enumerate() {
+            let mut best: Option<(f64, Shot)> = None;
             let r = self.reach[m];
             if r <= 0.0 {
+                per_model.push(None);
                 continue;
             }
             // Flat-surface depth profile on the node offsets within the reach.
@@ -603,8 +624,9 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     ));
                 }
             }
+            per_model.push(best);
         }
-        best
+        per_model
     }
 
     fn theta(&self, shots: &[Shot]) -> Vec<f64> {
@@ -1357,6 +1379,9 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
     let mut status;
     let mut last_converged = true;
     let mut reseats = 0;
+    let mut lookaheads = 0;
+    // A look-ahead shot that the next removal pass drops again ends the look-ahead (no cycle).
+    let (mut looked, mut look_blocked) = (false, false);
     loop {
         let best = cx.best_insertion(&cur);
         let pays = best.map(|(gain, _)| gain > min_gain).unwrap_or(false);
@@ -1368,10 +1393,54 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
             shots = s3;
             cost = c3;
             last_converged = conv;
+            if rem > 0 && looked {
+                look_blocked = true;
+            }
+            looked = false;
             if rem > 0 && cx.nit < settings.max_iter {
                 let comp = cx.compose(&shots, Params::None, false)?;
                 cur = height_map(&g, &comp);
                 continue;
+            }
+            // Look-ahead: a shot that does not pay on the current surface may pay once the
+            // plan is refined around it.
+            if settings.lookahead > 0
+                && !look_blocked
+                && cx.nit < settings.max_iter
+                && shots.len() < settings.max_shots
+            {
+                let comp = cx.compose(&shots, Params::None, false)?;
+                cur = height_map(&g, &comp);
+                let mut cands: Vec<(f64, Shot)> =
+                    cx.best_insertions(&cur).into_iter().flatten().collect();
+                cands.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.model.cmp(&y.1.model)));
+                let mut kept = false;
+                for (_, shot) in cands.into_iter().take(settings.lookahead) {
+                    if cx.nit >= settings.max_iter {
+                        break;
+                    }
+                    let mut trial = shots.clone();
+                    trial.push(shot);
+                    let comp = cx.compose(&trial, Params::None, false)?;
+                    let ev = cx.evaluate(&comp);
+                    if !ev.feasible {
+                        continue;
+                    }
+                    let (s2, c2, _) = cx.refine(trial, settings.refine_iter * 2, ev.cost)?;
+                    if c2 < cost - min_gain {
+                        shots = s2;
+                        cost = c2;
+                        kept = true;
+                        break;
+                    }
+                }
+                if kept {
+                    lookaheads += 1;
+                    looked = true;
+                    let comp = cx.compose(&shots, Params::None, false)?;
+                    cur = height_map(&g, &comp);
+                    continue;
+                }
             }
             status = if cx.nit >= settings.max_iter && !conv {
                 Status::MaxIterations
@@ -1413,6 +1482,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
             break;
         }
         insertions += 1;
+        looked = false;
         let (s2, c2, _) = cx.refine(trial, settings.refine_iter, ev.cost)?;
         // Removal is a pass over all shots: every few insertions (and at the end).
         let (s3, c3, rem) = if insertions % PRUNE_EVERY == 0 {
@@ -1526,6 +1596,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         insertions,
         removals,
         reseats,
+        lookaheads,
         qp_solves: cx.qp,
         cost: ev.cost,
         cost_empty,

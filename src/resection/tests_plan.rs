@@ -287,3 +287,73 @@ fn floor_guard_keeps_the_flat_depth_bound_at_the_floor_nodes() {
         "closest approach of the flat bound to floor + margin: {tight} mm"
     );
 }
+
+/// Look-ahead insertions (`Settings::lookahead`): on pockets that the plain greedy leaves with
+/// material a lone shot cannot take at a profit, the look-ahead keeps shots that pay once the
+/// plan is refined around them and never ends above the plain run's cost (the two runs agree up
+/// to the point where the plain one stops); with a floor it keeps the floor plus margin in
+/// prediction.
+#[test]
+fn lookahead_keeps_shots_that_pay_after_refinement_and_the_floor() {
+    let (g, z) = setup();
+    let m0 = crater(0.15, 0.9);
+    let m1 = crater(0.08, 0.6);
+    let m2 = crater(0.3, 0.7);
+    let mut kept = 0;
+    for (models, half, depth) in [
+        (vec![&m0], [0.4, 0.8], 0.2),
+        (vec![&m0], [0.6, 0.45], 0.3),
+        (vec![&m2, &m0], [0.6, 0.45], 0.3),
+        (vec![&m0, &m1], [0.45, 0.3], 0.2),
+    ] {
+        for with_floor in [false, true] {
+            let (target, floor) = pocket_over_floor(&g, half, depth, |x| x < -0.2, 0.12);
+            let margin = 0.01;
+            let p = Problem {
+                floor: if with_floor { Some(&floor[..]) } else { None },
+                ..without_floor(g, &z, &target, models.clone())
+            };
+            let base = Settings {
+                floor_margin: margin,
+                ..Settings::default()
+            };
+            let look = Settings {
+                lookahead: 2,
+                ..base.clone()
+            };
+            let r0 = plan(&p, &base).unwrap();
+            let r1 = plan(&p, &look).unwrap();
+            assert_eq!(r0.lookaheads, 0);
+            assert!(r1.success, "{:?}", r1.status);
+            assert!(
+                r1.cost <= r0.cost + 1e-12,
+                "{half:?} {depth}: look-ahead cost {} above the plain run's {}",
+                r1.cost,
+                r0.cost
+            );
+            if r1.lookaheads > 0 {
+                kept += 1;
+                assert!(
+                    r1.cost < r0.cost - r1.min_gain,
+                    "{} vs {}",
+                    r1.cost,
+                    r0.cost
+                );
+            }
+            if with_floor {
+                for i in 0..g.len() {
+                    if floor[i].is_finite() {
+                        assert!(
+                            r1.predicted[i] >= floor[i] + margin - 1e-12,
+                            "crossed the floor plus margin at node {i}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+    assert!(
+        kept >= 3,
+        "look-ahead insertions kept on {kept} of 8 problems"
+    );
+}

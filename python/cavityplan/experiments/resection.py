@@ -91,6 +91,13 @@ class StudySettings:
         B-scans along y; the renderer's defaults).
     gain_prior_shots : prior strength of the closed loop's depth correction (``cl``,
         ``peer-clc``; :func:`cavityplan.resection.estimate_depth_gains`).
+    overcut_weight, lookahead : ``overcut_weight`` and ``lookahead`` of our planner
+        (``plan_resection``).
+    reseat_passes, replan_reseat_passes : ``reseat_passes`` of our first plan call and of our
+        closed loop's later (replanning) calls.
+    residual_rounds : closed loop only (ours and the peer's): rounds after the main rounds (after
+        ``max_rounds``, or as soon as a main plan comes back empty), each planned on a rescan
+        with ``residual_overcut_weight`` as the planners' overcut weight and fired whole.
     """
 
     max_shots: int = 60
@@ -108,6 +115,12 @@ class StudySettings:
     scan_lateral_mm: float = 0.020
     scan_bscan_mm: float = 0.040
     gain_prior_shots: float = 4.0  # GAIN_PRIOR_SHOTS (chosen on held-out cases: docs/resection-planner.md)
+    overcut_weight: float = 1.0
+    lookahead: int = 0
+    reseat_passes: int = 0
+    replan_reseat_passes: int = 0
+    residual_rounds: int = 0
+    residual_overcut_weight: float = 1.0
 
     def validate(self) -> None:
         for name in (
@@ -121,6 +134,14 @@ class StudySettings:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"StudySettings.{name}: expected an integer >= 1, got {v!r}")
+        for name in ("lookahead", "reseat_passes", "replan_reseat_passes", "residual_rounds"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"StudySettings.{name}: expected an integer >= 0, got {v!r}")
+        for name in ("overcut_weight", "residual_overcut_weight"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"StudySettings.{name}: expected a finite number > 0, got {v!r}")
         if self.floor_margin_mm is not None and not (
             math.isfinite(self.floor_margin_mm) and self.floor_margin_mm >= 0
         ):
@@ -249,10 +270,17 @@ def fit_models(
 
 
 # -- one run -----------------------------------------------------------------------------------------
-def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int):
+def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int, *, overcut_weight=None, reseat_passes=None):
     from .. import plan_resection
 
-    kw = dict(floor=floor, max_shots=max_shots, max_tilt_deg=st.max_tilt_deg)
+    kw = dict(
+        floor=floor,
+        max_shots=max_shots,
+        max_tilt_deg=st.max_tilt_deg,
+        overcut_weight=st.overcut_weight if overcut_weight is None else overcut_weight,
+        reseat_passes=st.reseat_passes if reseat_passes is None else reseat_passes,
+        lookahead=st.lookahead,
+    )
     if st.floor_margin_mm is not None:
         kw["floor_margin_mm"] = st.floor_margin_mm
     t = time.perf_counter()
@@ -265,11 +293,11 @@ def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int
     return shots, r.predicted, dt, {"status": str(r.status), "success": bool(r.success)}
 
 
-def _plan_peer(peer, surface, target, models, floor, st: StudySettings, max_shots: int, seed: int):
+def _plan_peer(peer, surface, target, models, floor, st: StudySettings, max_shots: int, seed: int, *, overcut_weight=None):
     ps = peer.PeerSettings(
         n_samples=st.peer_samples,
         horizon=st.peer_horizon,
-        overcut_weight=st.peer_overcut_weight,
+        overcut_weight=st.peer_overcut_weight if overcut_weight is None else overcut_weight,
         floor_margin_mm=st.floor_margin_mm
         if st.floor_margin_mm is not None
         else peer.PeerSettings.floor_margin_mm,
@@ -339,23 +367,45 @@ def run_method(
     predicted_first = None
     rounds = 0
     fire_seed = seed
-    while len(fired) < st.max_shots and rounds < (st.max_rounds if closed else 1):
+    main_rounds = st.max_rounds if closed else 1
+    n_residual = st.residual_rounds if closed else 0
+    residual = False  # in the residual rounds (after the main ones; residual_overcut_weight)
+    residual_done = 0
+    while len(fired) < st.max_shots:
+        if not residual and rounds >= main_rounds:
+            if not n_residual:
+                break
+            residual = True
+        if residual and residual_done >= n_residual:
+            break
         rounds += 1
         left = st.max_shots - len(fired)
+        w = st.residual_overcut_weight if residual else None
         if method.startswith("peer"):
             shots, pred, dt, info = _plan_peer(
-                peer, measured, case.target, models, case.floor, st, left, seed + 7919 * rounds
+                peer, measured, case.target, models, case.floor, st, left, seed + 7919 * rounds,
+                overcut_weight=w,
             )
         else:
-            shots, pred, dt, info = _plan_ours(measured, case.target, models, case.floor, st, left)
+            shots, pred, dt, info = _plan_ours(
+                measured, case.target, models, case.floor, st, left, overcut_weight=w,
+                reseat_passes=st.replan_reseat_passes if rounds > 1 else None,
+            )
         plan_times.append(dt)
-        plan_info.append({**info, "shots": len(shots)})
+        plan_info.append({**info, "shots": len(shots), **({"residual": True} if residual else {})})
         if predicted_first is None:
             predicted_first = pred
         if not shots:
-            break
-        last = not closed or rounds == st.max_rounds
-        batch = shots if last else shots[: st.shots_per_round]
+            if n_residual and not residual:
+                residual = True  # nothing pays at the main weight: the residual rounds, on this scan
+                continue
+            break  # (a residual plan that is empty stays empty on the same surface)
+        if residual:
+            residual_done += 1
+        last = not closed or (
+            residual_done >= n_residual if residual else (rounds == main_rounds and not n_residual)
+        )
+        batch = shots if (last or residual or rounds == main_rounds) else shots[: st.shots_per_round]
         sim = [
             SimShot(center_mm=p, incident_vector=v, setting=setting_names[m]) for p, v, m in batch
         ]
