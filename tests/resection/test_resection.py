@@ -259,3 +259,28 @@ def test_floor_guard_holds_the_flat_depth_bound_with_a_slope_term():
         assert slack[name] >= margin - 1e-9, (name, slack)
     # The guard is what held the floor: the slope-aware prediction alone keeps more than needed.
     assert slack["sloped"] > margin + 0.005, slack
+
+
+def test_lookahead_keeps_the_floor_never_raises_the_cost_and_is_checked():
+    """Look-ahead insertions (``lookahead``): a shot that does not pay alone is inserted, the plan
+    refined, and kept only if the cost then drops; the plain run's cost is never beaten upward,
+    the floor plus margin holds in prediction, the count is reported, bad values are named."""
+    models = [crater_model(0.15, 0.9)]
+    s0 = _field()
+    X, Y = s0.grid()
+    floor = s0.with_z(np.where(X < -0.2, 0.1 - 0.12, np.nan))
+    kept = 0
+    for half, depth in (((0.4, 0.8), 0.2), ((0.6, 0.45), 0.3)):
+        target = s0.with_z(np.where((np.abs(X) < half[0]) & (np.abs(Y) < half[1]), 0.1 - depth, np.nan))
+        p0 = plan_resection(s0, target, models, floor_margin_mm=0.01)
+        p1 = plan_resection(s0, target, models, floor_margin_mm=0.01, lookahead=2)
+        assert p0.lookaheads == 0 and p1.success
+        assert p1.cost <= p0.cost + 1e-12
+        kept += p1.lookaheads > 0
+        pf = plan_resection(s0, target, models, floor=floor, floor_margin_mm=0.01, lookahead=2)
+        has = np.isfinite(floor.z)
+        assert np.min(pf.predicted.z[has] - floor.z[has]) >= 0.01 - 1e-12
+        assert pf.to_dict()["planner"]["lookaheads"] == pf.lookaheads
+    assert kept >= 1
+    with pytest.raises(ValueError, match="lookahead"):
+        plan_resection(s0, s0.with_z(s0.z - 0.1), models, lookahead=-1)

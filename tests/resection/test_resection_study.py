@@ -303,3 +303,30 @@ def test_study_folder_is_replaced_only_when_it_holds_a_previous_study(tmp_path):
     study._prepare(prev, overwrite=True)
     # the study's own outputs go, the cached cases stay
     assert sorted(p.name for p in prev.iterdir()) == ["cases"]
+
+
+@needs_planner
+@needs_prediction
+def test_residual_rounds_and_planner_options_of_the_protocol(tiny_case, tmp_path):
+    """``residual_rounds``: after the main rounds (here one) the closed loop rescans and plans
+    again with ``residual_overcut_weight``, firing that plan whole; the shot limit holds; the
+    feed-forward protocol never has one; bad protocol values are named."""
+    cases, mfile = tiny_case
+    case = study.read_cases(cases)[0]
+    models = [DepthModel.load(mfile)]
+    base = dict(max_shots=6, shots_per_round=1, max_rounds=1, floor_margin_mm=0.05, cli_timing=False, scan_lateral_mm=0.04, scan_bscan_mm=0.08)
+    st = study.StudySettings(**base, residual_rounds=1, residual_overcut_weight=0.5, lookahead=1)
+    rec, _, _ = study.run_method("cl-raw", case, models, case.settings, st, seed=3, out_dir=tmp_path / "a")
+    assert rec["shots"] <= st.max_shots
+    assert rec["rounds"] <= st.max_rounds + st.residual_rounds
+    flags = [p.get("residual", False) for p in rec["plans"]]
+    assert flags[0] is False and (len(flags) == 1 or flags[1:] == [True])
+    # the first round fired its whole plan (max_rounds = 1) and the residual one was planned on a scan
+    assert len(rec["scan_unseen_fraction"]) == (1 if len(flags) > 1 else 0)
+    plain, _, _ = study.run_method("cl-raw", case, models, case.settings, study.StudySettings(**base), seed=3, out_dir=tmp_path / "b")
+    assert plain["rounds"] == 1 and not any(p.get("residual") for p in plain["plans"])
+    ff, _, _ = study.run_method("ff", case, models, case.settings, st, seed=3, out_dir=tmp_path / "c")
+    assert ff["rounds"] == 1 and not any(p.get("residual") for p in ff["plans"])
+    for bad in (dict(residual_rounds=-1), dict(residual_overcut_weight=0.0), dict(lookahead=1.5), dict(overcut_weight=float("nan"))):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            study.StudySettings(**bad).validate()
