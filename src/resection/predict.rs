@@ -414,6 +414,21 @@ fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
     ]
 }
 
+/// A node a shot reaches, with what the derivative pass needs: row-major index and (i, j), the
+/// depth d and its partials dd/ds, dd/dcos, u = (I - v v^T)(P - c), s = |u| and v . (P - c).
+#[derive(Debug, Clone, Copy)]
+struct Reached {
+    idx: usize,
+    i: usize,
+    j: usize,
+    d: f64,
+    gs: f64,
+    gc: f64,
+    u: [f64; 3],
+    s: f64,
+    ve: f64,
+}
+
 /// Neighbour indices (lo, hi) of index k in 0..n for a central difference, one-sided at the edge
 /// or next to an unknown node.
 #[inline]
@@ -581,6 +596,71 @@ pub fn compose<M: SurfaceDepth>(
     params: Params,
     hits: bool,
 ) -> Result<Composition> {
+    compose_cached(grid, z, shots, nets, reach, params, hits, None)
+}
+
+/// What the first pass of one shot found on the surface before it (the nodes it reaches, their
+/// depths and partials, the window-mean tangents): a function of that surface and the shot
+/// alone, so a later composition whose shots begin with the same shots can take it as it is.
+#[derive(Debug, Clone, Default)]
+struct FirstPass {
+    dep: Vec<Reached>,
+    frames: Vec<([f64; 3], [f64; 3])>,
+    any_slope: bool,
+}
+
+/// What a [`PassCache`] was filled for: grid, the heights' address and length, the models'
+/// addresses and the bits of their reach radii.
+type CacheKey = (Grid, usize, usize, Vec<usize>, Vec<u64>);
+
+/// The first passes of the last composition's shots, for [`compose_cached`]: a composition
+/// whose shots begin with the same shots (bit for bit) on the same surface and models skips
+/// the first pass (the model evaluations, normals and depths) of that common prefix and replays
+/// the rest (moves, tangents) exactly as [`compose`] does, so it gives the same bits. What a
+/// planner gains: an appended shot, a removed one and the final composition cost only the
+/// shots after the first that changed.
+#[derive(Debug, Default)]
+pub struct PassCache {
+    /// The surface and models the passes were computed for: grid, the heights' address and
+    /// length, the models' addresses and reach radii (a mismatch empties the cache).
+    key: Option<CacheKey>,
+    shots: Vec<Shot>,
+    passes: Vec<FirstPass>,
+    /// Shots whose first pass was taken from the cache, over all compositions (a statistic).
+    pub reused: usize,
+}
+
+impl PassCache {
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+fn same_shot(a: &Shot, b: &Shot) -> bool {
+    a.model == b.model
+        && a.axis_point
+            .iter()
+            .chain(a.direction.iter())
+            .zip(b.axis_point.iter().chain(b.direction.iter()))
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// [`compose`], reusing (and updating) `cache`'s first passes of the shots this composition
+/// shares, as a prefix, with the last one composed through the same cache. The cache must be
+/// used with one surface `z` and one set of models: it checks the grid, the heights' address
+/// and the models' addresses and reach radii, and starts afresh when they differ (the caller
+/// keeps `z` and the models alive and unchanged while it uses the cache, as a planner does).
+#[allow(clippy::too_many_arguments)]
+pub fn compose_cached<M: SurfaceDepth>(
+    grid: &Grid,
+    z: &[f64],
+    shots: &[Shot],
+    nets: &[&M],
+    reach: &[f64],
+    params: Params,
+    hits: bool,
+    mut cache: Option<&mut PassCache>,
+) -> Result<Composition> {
     if z.len() != grid.len() {
         return Err(CoreError::arg(
             "surface",
@@ -605,6 +685,36 @@ pub fn compose<M: SurfaceDepth>(
     for (k, s) in shots.iter().enumerate() {
         s.validate(k, nets.len())?;
     }
+    let reuse = match cache.as_deref_mut() {
+        Some(pc) => {
+            let key = (
+                *grid,
+                z.as_ptr() as usize,
+                z.len(),
+                nets.iter()
+                    .map(|m| *m as *const M as usize)
+                    .collect::<Vec<_>>(),
+                reach.iter().map(|r| r.to_bits()).collect::<Vec<_>>(),
+            );
+            if pc.key.as_ref() != Some(&key) {
+                pc.key = Some(key);
+                pc.shots.clear();
+                pc.passes.clear();
+            }
+            let n = pc
+                .shots
+                .iter()
+                .zip(shots)
+                .take_while(|(a, b)| same_shot(a, b))
+                .count()
+                .min(pc.passes.len());
+            pc.shots.truncate(n);
+            pc.passes.truncate(n);
+            pc.reused += n;
+            n
+        }
+        None => 0,
+    };
     let (nx, ny) = (grid.nx, grid.ny);
     let mut pts: Vec<[f64; 3]> = Vec::with_capacity(grid.len());
     let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -629,12 +739,17 @@ pub fn compose<M: SurfaceDepth>(
     let mut sideways = false;
     let mut hit_list = Vec::new();
     // Scratch per shot.
-    let mut dep: Vec<(usize, f64, f64, f64, [f64; 3], f64)> = Vec::new();
+    let mut dep: Vec<Reached> = Vec::new();
+    // Scratch of the derivative pass: the unit radial direction (I - v v^T)(P - c) / s of each
+    // entry of `dep` (zero where s <= S_EPS), and one tangent's new values.
+    let mut radial: Vec<[f64; 3]> = Vec::new();
+    let mut upd: Vec<[f64; 3]> = Vec::new();
     // Window-mean tangents (a, b) of each entry of `dep` when the slope is averaged.
     let mut frames: Vec<([f64; 3], [f64; 3])> = Vec::new();
     // Scratch of the batched evaluation: node, (I - v v^T)(P - c), s, f(s), f'(s).
     let mut bidx: Vec<usize> = Vec::new();
     let mut bu: Vec<[f64; 3]> = Vec::new();
+    let mut bve: Vec<f64> = Vec::new();
     let (mut bdist, mut bd, mut bg): (Vec<f64>, Vec<f64>, Vec<f64>) =
         (Vec::new(), Vec::new(), Vec::new());
     for (k, shot) in shots.iter().enumerate() {
@@ -655,12 +770,22 @@ pub fn compose<M: SurfaceDepth>(
         if hits {
             hit_list.push(axis_hit(grid, &pts, &c, &v, side));
         }
-        // Pass 1 on the surface before the shot: depth and partials at every reached node.
+        // Pass 1 on the surface before the shot: depth and partials at every reached node
+        // (or the cache's, computed on the same surface for the same shot).
         let slope = net.has_slope();
         let r2 = r * r * (1.0 + 1e-12);
+        let cached = k < reuse;
         dep.clear();
         frames.clear();
         let mut any_slope = false;
+        if cached {
+            if let Some(pc) = cache.as_deref_mut() {
+                let fp = &mut pc.passes[k];
+                std::mem::swap(&mut dep, &mut fp.dep);
+                std::mem::swap(&mut frames, &mut fp.frames);
+                any_slope = fp.any_slope;
+            }
+        }
         // Slope averaged over the model's lateral scale: window means of the per-spacing
         // tangents over the reach box widened by the window (summed-area tables).
         let (kx, ky) = if slope {
@@ -675,7 +800,7 @@ pub fn compose<M: SurfaceDepth>(
             j0: bx.j0.saturating_sub(kx),
             j1: (bx.j1 + kx).min(nx),
         };
-        let sums = if smooth {
+        let sums = if smooth && !cached {
             Some(BoxSums::build(eb, |i, j| {
                 if pts[i * nx + j][2].is_finite() {
                     Some(unit_frame(&pts, grid, i, j))
@@ -686,12 +811,16 @@ pub fn compose<M: SurfaceDepth>(
         } else {
             None
         };
-        if !slope {
+        if !cached {
+            dep.reserve(bx.count());
+        }
+        if !slope && !cached {
             // No slope term: d = f(s) wherever the surface faces; gather the reached nodes,
             // then evaluate the model over them in one vectorised batch.
             bidx.clear();
             bu.clear();
             bdist.clear();
+            bve.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
                     let p = pts[i * nx + j];
@@ -712,16 +841,28 @@ pub fn compose<M: SurfaceDepth>(
                     bidx.push(i * nx + j);
                     bu.push(u);
                     bdist.push(s);
+                    bve.push(ve);
                 }
             }
             bd.resize(bdist.len(), 0.0);
             bg.resize(bdist.len(), 0.0);
             net.flat_batch(&bdist, &mut bd, &mut bg);
             for q in 0..bdist.len() {
-                dep.push((bidx[q], bd[q], bg[q], 0.0, bu[q], bdist[q]));
+                let idx = bidx[q];
+                dep.push(Reached {
+                    idx,
+                    i: idx / nx,
+                    j: idx % nx,
+                    d: bd[q],
+                    gs: bg[q],
+                    gc: 0.0,
+                    u: bu[q],
+                    s: bdist[q],
+                    ve: bve[q],
+                });
             }
         }
-        for i in (if slope { bx.i0 } else { bx.i1 })..bx.i1 {
+        for i in (if slope && !cached { bx.i0 } else { bx.i1 })..bx.i1 {
             for j in bx.j0..bx.j1 {
                 let p = pts[i * nx + j];
                 if !p[2].is_finite() {
@@ -756,7 +897,17 @@ pub fn compose<M: SurfaceDepth>(
                 if dc != 0.0 {
                     any_slope = true;
                 }
-                dep.push((i * nx + j, d, ds, dc, u, s));
+                dep.push(Reached {
+                    idx: i * nx + j,
+                    i,
+                    j,
+                    d,
+                    gs: ds,
+                    gc: dc,
+                    u,
+                    s,
+                    ve,
+                });
             }
         }
         // Tangents of this shot's own parameters start at zero on its reach box.
@@ -770,6 +921,14 @@ pub fn compose<M: SurfaceDepth>(
         let vertical = v[0] == 0.0 && v[1] == 0.0;
         if per > 0 && !dep.is_empty() {
             let pd = shot_param_derivs(shot, params);
+            radial.clear();
+            radial.extend(dep.iter().map(|r| {
+                if r.s > S_EPS {
+                    [r.u[0] / r.s, r.u[1] / r.s, r.u[2] / r.s]
+                } else {
+                    [0.0; 3]
+                }
+            }));
             for (t, patch) in tangents.iter_mut().enumerate() {
                 let own = owner[t] == k;
                 let inter = patch.b.intersect(&bx);
@@ -822,17 +981,40 @@ pub fn compose<M: SurfaceDepth>(
                 } else {
                     None
                 };
-                let mut upd: Vec<(usize, [f64; 3])> = Vec::with_capacity(dep.len());
-                for (e_k, &(idx, d, gs, gc, u, s)) in dep.iter().enumerate() {
-                    let (i, j) = (idx / nx, idx % nx);
+                if still_normal {
+                    // A shot's own position tangent (dv = 0): zero before the shot, so
+                    // tp = 0 and cos theta does not move; written straight into its patch
+                    // (its box is the reach box, which holds every reached node). The same
+                    // operations as the general loop below, so the same bits.
+                    let (b, w) = (patch.b, patch.b.width());
+                    let tp = [0.0f64; 3];
+                    let mut lateral = false;
+                    for (r, sh) in dep.iter().zip(radial.iter()) {
+                        let mut dsv = 0.0;
+                        if r.s > S_EPS {
+                            dsv = dot(sh, &sub(&tp, &dcp)) - r.ve * dot(sh, &dvp);
+                        }
+                        let dcos = 0.0;
+                        let dd = r.gs * dsv + r.gc * dcos;
+                        let nt = [
+                            tp[0] + dd * v[0] + r.d * dvp[0],
+                            tp[1] + dd * v[1] + r.d * dvp[1],
+                            tp[2] + dd * v[2] + r.d * dvp[2],
+                        ];
+                        lateral |= nt[0] != 0.0 || nt[1] != 0.0;
+                        patch.v[(r.i - b.i0) * w + (r.j - b.j0)] = nt;
+                    }
+                    patch.lateral |= lateral;
+                    continue;
+                }
+                upd.clear();
+                for (e_k, (r, sh)) in dep.iter().zip(radial.iter()).enumerate() {
+                    let (i, j, d, gs, gc, s) = (r.i, r.j, r.d, r.gs, r.gc, r.s);
                     let tp = patch.get(i, j);
-                    let p = pts[idx];
-                    let e = sub(&p, &c);
-                    let ve = dot(&v, &e);
+                    let ve = r.ve;
                     let mut dsv = 0.0;
                     if s > S_EPS {
-                        let sh = [u[0] / s, u[1] / s, u[2] / s];
-                        dsv = dot(&sh, &sub(&tp, &dcp)) - ve * dot(&sh, &dvp);
+                        dsv = dot(sh, &sub(&tp, &dcp)) - ve * dot(sh, &dvp);
                     }
                     let mut dcos = 0.0;
                     if gc != 0.0 && !still_normal {
@@ -875,23 +1057,23 @@ pub fn compose<M: SurfaceDepth>(
                         tp[1] + dd * v[1] + d * dvp[1],
                         tp[2] + dd * v[2] + d * dvp[2],
                     ];
-                    upd.push((idx, nt));
+                    upd.push(nt);
                 }
-                for (idx, nt) in upd {
-                    let (i, j) = (idx / nx, idx % nx);
+                for (r, nt) in dep.iter().zip(upd.iter()) {
+                    let (i, j) = (r.i, r.j);
                     if nt[0] != 0.0 || nt[1] != 0.0 {
                         patch.lateral = true;
                     }
                     if patch.b.contains(i, j) {
                         let w = patch.b.width();
-                        patch.v[(i - patch.b.i0) * w + (j - patch.b.j0)] = nt;
+                        patch.v[(i - patch.b.i0) * w + (j - patch.b.j0)] = *nt;
                     }
                 }
             }
         }
         // Move the points.
         let lat = (v[0] * v[0] + v[1] * v[1]).sqrt();
-        for &(idx, d, _, _, _, _) in dep.iter() {
+        for &Reached { idx, d, .. } in dep.iter() {
             let p = &mut pts[idx];
             p[0] += d * v[0];
             p[1] += d * v[1];
@@ -914,6 +1096,21 @@ pub fn compose<M: SurfaceDepth>(
         } else {
             bx
         });
+        if let Some(pc) = cache.as_deref_mut() {
+            if cached {
+                // Back into the cache (the scratch buffers come back too).
+                let fp = &mut pc.passes[k];
+                std::mem::swap(&mut dep, &mut fp.dep);
+                std::mem::swap(&mut frames, &mut fp.frames);
+            } else {
+                pc.passes.push(FirstPass {
+                    dep: std::mem::take(&mut dep),
+                    frames: std::mem::take(&mut frames),
+                    any_slope,
+                });
+                pc.shots.push(*shot);
+            }
+        }
     }
     Ok(Composition {
         points: pts,
