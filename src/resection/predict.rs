@@ -27,6 +27,7 @@
 
 use crate::depth::DepthNet;
 use crate::error::{check_finite, CoreError, Result};
+use rayon::prelude::*;
 
 /// Distance from the beam axis below which ds/dP is taken as the zero subgradient (mm).
 pub const S_EPS: f64 = 1e-12;
@@ -619,7 +620,7 @@ type CacheKey = (Grid, usize, usize, Vec<usize>, Vec<u64>);
 /// the rest (moves, tangents) exactly as [`compose`] does, so it gives the same bits. What a
 /// planner gains: an appended shot, a removed one and the final composition cost only the
 /// shots after the first that changed.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct PassCache {
     /// The surface and models the passes were computed for: grid, the heights' address and
     /// length, the models' addresses and reach radii (a mismatch empties the cache).
@@ -628,6 +629,27 @@ pub struct PassCache {
     passes: Vec<FirstPass>,
     /// Shots whose first pass was taken from the cache, over all compositions (a statistic).
     pub reused: usize,
+    /// Evaluate the first pass of a shot with a slope term over rayon's pool when its reach box
+    /// holds at least `parallel_min_nodes` nodes (rows in fixed chunks, joined in order: the
+    /// same bits with any number of threads). On in [`PassCache::new`] (the planner's cache).
+    pub parallel: bool,
+    pub parallel_min_nodes: usize,
+}
+
+/// Rows per task of the parallel first pass.
+const PARALLEL_ROWS: usize = 8;
+
+impl Default for PassCache {
+    fn default() -> Self {
+        PassCache {
+            key: None,
+            shots: Vec::new(),
+            passes: Vec::new(),
+            reused: 0,
+            parallel: true,
+            parallel_min_nodes: 4096,
+        }
+    }
 }
 
 impl PassCache {
@@ -715,6 +737,9 @@ pub fn compose_cached<M: SurfaceDepth>(
         }
         None => 0,
     };
+    let (parallel, parallel_min) = cache
+        .as_deref()
+        .map_or((false, 0), |pc| (pc.parallel, pc.parallel_min_nodes));
     let (nx, ny) = (grid.nx, grid.ny);
     let mut pts: Vec<[f64; 3]> = Vec::with_capacity(grid.len());
     let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -862,7 +887,9 @@ pub fn compose_cached<M: SurfaceDepth>(
                 });
             }
         }
-        for i in (if slope && !cached { bx.i0 } else { bx.i1 })..bx.i1 {
+        // One row of the reach box (the slope path): its reached nodes and window-mean tangents.
+        let row = |i: usize, dep: &mut Vec<Reached>, frames: &mut Vec<([f64; 3], [f64; 3])>| {
+            let mut any = false;
             for j in bx.j0..bx.j1 {
                 let p = pts[i * nx + j];
                 if !p[2].is_finite() {
@@ -886,16 +913,14 @@ pub fn compose_cached<M: SurfaceDepth>(
                     frames.push((a, b));
                     let m = cross(&a, &b);
                     -dot(&v, &m) / dot(&m, &m).sqrt()
-                } else if slope {
+                } else {
                     let (a, b, _, _) = frame(&pts, grid, i, j);
                     let m = cross(&a, &b);
                     -dot(&v, &m) / dot(&m, &m).sqrt()
-                } else {
-                    1.0
                 };
                 let (d, ds, dc) = net.depth_on_surface(s, cos);
                 if dc != 0.0 {
-                    any_slope = true;
+                    any = true;
                 }
                 dep.push(Reached {
                     idx: i * nx + j,
@@ -908,6 +933,33 @@ pub fn compose_cached<M: SurfaceDepth>(
                     s,
                     ve,
                 });
+            }
+            any
+        };
+        if slope && !cached {
+            if parallel && bx.count() >= parallel_min {
+                // Rows in fixed chunks on rayon's pool, joined in row order: the same entries
+                // in the same order as the serial loop, whatever the thread count.
+                let rows: Vec<usize> = (bx.i0..bx.i1).collect();
+                let parts: Vec<_> = rows
+                    .par_chunks(PARALLEL_ROWS)
+                    .map(|chunk| {
+                        let (mut d, mut f, mut any) = (Vec::new(), Vec::new(), false);
+                        for &i in chunk {
+                            any |= row(i, &mut d, &mut f);
+                        }
+                        (d, f, any)
+                    })
+                    .collect();
+                for (d, f, any) in parts {
+                    dep.extend_from_slice(&d);
+                    frames.extend_from_slice(&f);
+                    any_slope |= any;
+                }
+            } else {
+                for i in bx.i0..bx.i1 {
+                    any_slope |= row(i, &mut dep, &mut frames);
+                }
             }
         }
         // Tangents of this shot's own parameters start at zero on its reach box.

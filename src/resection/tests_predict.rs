@@ -517,7 +517,10 @@ fn check_cache_sequence<M: SurfaceDepth>(
 ) -> usize {
     let r: Vec<f64> = nets.iter().map(|m| m.reach()).collect();
     let mut cache = PassCache::new();
+    // Every first pass with a slope term on the pool (rows in chunks), alternately serial.
+    cache.parallel_min_nodes = 0;
     for (q, s) in seqs.iter().enumerate() {
+        cache.parallel = q % 3 != 2;
         let p = params[q % params.len()];
         let a = compose(g, z, s, nets, &r, p, true).unwrap();
         let b = compose_cached(g, z, s, nets, &r, p, true, Some(&mut cache)).unwrap();
