@@ -23,6 +23,18 @@ CASES = {
     "import cavityplan": [sys.executable, "-c", "import cavityplan"],
     "import cavityplan + scipy.optimize": [sys.executable, "-c", "import cavityplan, scipy.optimize"],
     "cavityplan --help": [shutil.which("cavityplan") or "cavityplan", "--help"],
+    # What `cavityplan resect` imports before it plans (parser, height maps, planner, models), and
+    # every public name of the package (what `import cavityplan` cost before its lazy imports).
+    "resect's imports": [
+        sys.executable,
+        "-c",
+        "import cavityplan.cli as c, cavityplan.resection, cavityplan.model; c._resect_parser()",
+    ],
+    "import cavityplan + every public name": [
+        sys.executable,
+        "-c",
+        "import cavityplan as c; [getattr(c, n) for n in c.__all__]",
+    ],
 }
 
 

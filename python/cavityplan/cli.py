@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
-
-import numpy as np
 
 from ._options import COUNT, FINITE_MM, POSITIVE_MM, SEED, number  # noqa: F401 (cli.number and friends: every subcommand's numeric options)
 
 
 def _demo(args: argparse.Namespace) -> int:
     """Predicts one cavity on a planar patch with a hand-set SLP and prints a summary."""
+    import numpy as np
+
     from . import DepthModel, cavity_jacobian, predict_cavity
 
     model = DepthModel([-2.5], [0.3], [1.1], 0.05, [0.0, 1.5], [0.0, 0.8])
@@ -293,6 +294,11 @@ def _resect_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["resect"] and "numpy" not in sys.modules:
+        # A plan does no BLAS work: numpy's OpenBLAS need not start a thread per core at its
+        # import (0.1-0.5 s of a CLI call's wall time on a loaded machine). A caller's own
+        # setting wins.
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     args = (_resect_parser() if argv[:1] == ["resect"] else build_parser()).parse_args(argv)
     try:
         return int(args.func(args) or 0)

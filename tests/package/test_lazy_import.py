@@ -55,3 +55,22 @@ def test_submodules_and_unknown_names():
     assert cavityplan.heightmap.HeightMap is cavityplan.HeightMap
     with pytest.raises(AttributeError, match="no attribute 'not_a_name'"):
         cavityplan.not_a_name  # noqa: B018
+
+
+def test_the_resect_call_starts_numpy_with_one_blas_thread_unless_the_caller_says():
+    code = (
+        "import os, sys\n"
+        "from cavityplan import cli\n"
+        "try:\n    cli.main(['resect', '--help'])\nexcept SystemExit:\n    pass\n"
+        "import numpy\n"
+        "tasks = len(os.listdir('/proc/self/task')) if os.path.isdir('/proc/self/task') else 'na'\n"
+        "print(os.environ.get('OPENBLAS_NUM_THREADS'), tasks)\n"
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env, timeout=120)
+    value, tasks = out.stdout.split()[-2:]
+    assert value == "1"
+    assert tasks in ("1", "na")  # set before numpy's import: no BLAS worker thread
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env, timeout=120)
+    assert out.stdout.split()[-2] == "2"
