@@ -8,9 +8,11 @@
   (both on one thread), with the fused FK + Jacobian for scale.
 * ``volume_metrics`` of two concentric radial fields: wall time through Python against the
   core's own ``time_s`` (reported by the core).
-* ``volume_metrics`` of two radial fields with offset centres at tol 1e-6, 1e-8, 1e-10: median
-  wall time, nodes, and the actual relative error against a high-precision reference (a numpy
-  polar rule about the truth's centre, ``tests/reference.py::offset_radial_pair_integrals``).
+* ``volume_metrics`` of two radial fields with offset centres at tol 1e-1 ... 1e-10: median
+  wall time, the core's time, nodes, ns per node, and the actual relative error against a
+  high-precision reference (a numpy polar rule about the truth's centre,
+  ``tests/reference.py::offset_radial_pair_integrals``), for the default path (the lean polar
+  rule) and, interleaved call by call, ``method="polar"`` (the adaptive polar path it replaces).
 
 Every figure is a median over interleaved calls; the machine's load average is printed.
 """
@@ -187,21 +189,35 @@ def bench_volume(model, calls):
     print("\nvolume_metrics, radial pair with offset centres (0.31, -0.17)")
     print("  (error: max over the five integrals of |ours - reference| / max(V_pred, V_truth); the")
     print("  reference, tests/reference.py at (32, 20, 4), is itself good to ~5e-11 here)")
-    print(f"  {'tol':>7s} {'wall us':>9s} {'core us':>8s} {'nodes':>8s} {'lines':>6s} {'method':>10s} {'max rel err':>12s}")
+    print("  (auto: the lean polar rule where it applies; method=\"polar\": the adaptive polar path,")
+    print("  main's path before polar4; the two are timed interleaved, call by call)")
+    print(
+        f"  {'tol':>7s} {'method':>10s} {'wall us':>9s} {'core us':>8s} {'nodes':>8s} {'ns/node':>8s}"
+        f" {'lines':>6s} {'max rel err':>12s} {'speed-up':>9s}"
+    )
     # tol 1e-1 and 1e-2: the work of the structure alone (the first pass), whatever the accuracy asked.
     for tol in (1e-1, 1e-2, 1e-6, 1e-8, 1e-10):
         n = max(5, calls // 20)
-        ts = []
+        ts = {"auto": [], "polar": []}
+        cs = {"auto": [], "polar": []}
+        ms = {}
         for _ in range(n):
-            t0 = time.perf_counter()
-            m = cavityplan.volume_metrics(p, t, tol=tol)
-            ts.append(time.perf_counter() - t0)
-        vals = np.array([m.v_pred, m.v_truth, m.v_overlap, m.v_under, m.v_over])
-        err = np.max(np.abs(vals - ref)) / max(ref[0], ref[1])
-        core = 1e6 * getattr(m, "time_s", float("nan"))
-        print(
-            f"  {tol:7.0e} {1e6 * statistics.median(ts):9.1f} {core:8.1f} {m.nodes:8d} {m.lines:6d} {m.method:>10s} {err:12.2e}"
-        )
+            for method in ("auto", "polar"):
+                t0 = time.perf_counter()
+                ms[method] = cavityplan.volume_metrics(p, t, tol=tol, method=method)
+                ts[method].append(time.perf_counter() - t0)
+                cs[method].append(getattr(ms[method], "time_s", float("nan")))
+        wall = {k: statistics.median(v) for k, v in ts.items()}
+        for method in ("auto", "polar"):
+            m = ms[method]
+            vals = np.array([m.v_pred, m.v_truth, m.v_overlap, m.v_under, m.v_over])
+            err = np.max(np.abs(vals - ref)) / max(ref[0], ref[1])
+            core = 1e6 * statistics.median(cs[method])
+            ratio = f"{wall['polar'] / wall['auto']:8.1f}x" if method == "auto" else ""
+            print(
+                f"  {tol:7.0e} {m.method:>10s} {1e6 * wall[method]:9.1f} {core:8.1f} {m.nodes:8d}"
+                f" {1e3 * core / m.nodes:8.1f} {m.lines:6d} {err:12.2e} {ratio:>9s}"
+            )
 
 
 def reference_offset(p, t):

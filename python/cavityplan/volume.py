@@ -402,9 +402,10 @@ class VolumeMetrics:
     tol: float
     #: Whether the error estimate met ``tol * max(v_pred, v_truth)``.
     converged: bool
-    #: "radial" (1-D in r, both fields radial about the beam axis), "polar" (two radial
-    #: fields, one centred inside the ROI: angle about that centre, then along each ray) or
-    #: "cartesian" (2-D).
+    #: "radial" (1-D in r, both fields radial about the beam axis), "lean_polar" or "polar"
+    #: (two radial fields, one centred inside the ROI: angle about that centre, then along
+    #: each ray; the lean rule where both profiles are non-increasing where positive, see
+    #: docs/volume-metrics.md) or "cartesian" (2-D).
     method: str
     #: Wall time of the core's computation (s), GIL released.
     time_s: float = float("nan")
@@ -474,10 +475,12 @@ def volume_metrics(
         Work limit (field-pair evaluations), a hard one: ``nodes <= max_nodes`` always. Hitting
         it while refining returns ``converged=False`` and warns; hitting it before one pass
         over the ROI (every piece between kinks, grid lines and rims integrated once) raises.
-    method : {"auto", "cartesian"}
-        ``"auto"``: radial for two fields centred on the beam axis, polar for two radial fields
-        one of whose centres is inside the ROI, cartesian otherwise. ``"cartesian"`` forces the
-        2-D Cartesian path (to compare the methods).
+    method : {"auto", "cartesian", "polar"}
+        ``"auto"``: radial for two fields centred on the beam axis; for two radial fields one
+        of whose centres is inside the ROI the lean polar rule (``"lean_polar"``) where it
+        applies, else the adaptive polar one; cartesian otherwise. ``"cartesian"`` forces the
+        2-D Cartesian path and ``"polar"`` the adaptive polar one where it applies (to compare
+        the methods).
 
     Returns
     -------

@@ -239,9 +239,10 @@ fn volume_metrics<'py>(
     let method = match method {
         "auto" => None,
         "cartesian" => Some(volume::Method::Cartesian),
+        "polar" => Some(volume::Method::Polar),
         _ => {
             return Err(PyValueError::new_err(format!(
-                "method: expected \"auto\" or \"cartesian\", got {method:?}"
+                "method: expected \"auto\", \"cartesian\" or \"polar\", got {method:?}"
             )))
         }
     };

@@ -32,6 +32,7 @@
 //! The tolerance is relative to max(V_pred, V_truth) and applies to all five integrals.
 
 pub mod field;
+mod lean;
 pub mod plane;
 mod polar;
 pub mod quad;
@@ -50,9 +51,11 @@ pub struct VolumeSettings {
     pub tol: f64,
     /// Work limit in field-pair evaluations; hitting it ends the run with `converged = false`.
     pub max_nodes: usize,
-    /// Which quadrature: `None` picks (radial for two fields centred on the beam axis, polar
-    /// for two radial fields one of whose centres lies inside the ROI, cartesian otherwise);
-    /// `Some(Method::Cartesian)` forces the 2-D Cartesian path (for tests and comparisons).
+    /// Which quadrature: `None` picks (radial for two fields centred on the beam axis, the
+    /// lean polar rule, or where it does not apply the adaptive polar one, for two radial
+    /// fields one of whose centres lies inside the ROI, cartesian otherwise);
+    /// `Some(Method::Cartesian)` forces the 2-D Cartesian path and `Some(Method::Polar)` the
+    /// adaptive polar path where it applies (for tests and comparisons).
     pub method: Option<Method>,
 }
 
@@ -94,6 +97,11 @@ pub enum Method {
     /// Two radial fields: outer over the angle about one field's centre (inside the ROI),
     /// inner along each ray, with the other field's kink circles and every crossing split out.
     Polar,
+    /// The lean polar rule (polar4, `lean.rs`): one 2-D integral, T = int (X+ - Y+)+, with the
+    /// centre field's ray antiderivative tabulated and the crossing curve found in two-centre
+    /// coordinates; the volumes are 1-D integrals. Chosen where it applies (both profiles
+    /// non-increasing where positive), else [`Method::Polar`].
+    LeanPolar,
 }
 
 impl Method {
@@ -102,6 +110,7 @@ impl Method {
             Method::Radial => "radial",
             Method::Cartesian => "cartesian",
             Method::Polar => "polar",
+            Method::LeanPolar => "lean_polar",
         }
     }
 }
@@ -148,6 +157,22 @@ pub struct Integrals {
     pub complete: bool,
 }
 
+impl Integrals {
+    /// No estimate: the work limit (or a NaN) stopped the first pass.
+    fn stopped(method: Method, nodes: usize) -> Self {
+        Integrals {
+            value: ZERO,
+            err: ZERO,
+            nodes,
+            pieces: 0,
+            lines: 0,
+            converged: false,
+            method,
+            complete: false,
+        }
+    }
+}
+
 fn check_roi(roi_radius: f64) -> Result<()> {
     check_finite("roi_radius", &[roi_radius])?;
     if roi_radius <= 0.0 {
@@ -170,6 +195,8 @@ pub fn integrate(
     settings.validate()?;
     let mut budget = Budget::new(settings.max_nodes);
     let forced = settings.method == Some(Method::Cartesian);
+    // `Some(Method::Polar)` forces the adaptive polar path of [`polar`] (skipping the lean rule).
+    let adaptive_polar = settings.method == Some(Method::Polar);
     let r = match (pred, truth) {
         (DepthField::Radial(p), DepthField::Radial(t))
             if !forced && p.offset == [0.0, 0.0] && t.offset == [0.0, 0.0] =>
@@ -179,8 +206,21 @@ pub fn integrate(
         (DepthField::Radial(p), DepthField::Radial(t))
             if !forced && polar::polar_centre(p, t, roi_radius).is_some() =>
         {
-            polar::polar(pred, truth, p, t, roi_radius, settings.tol, &mut budget)
-                .unwrap_or_else(|| cartesian(pred, truth, roi_radius, settings.tol, &mut budget))
+            let lean = if adaptive_polar {
+                None
+            } else {
+                lean::lean(p, t, roi_radius, settings.tol, &mut budget)
+            };
+            match lean {
+                Some(r) => r,
+                // The work limit (or a NaN) stopped the lean rule's first pass.
+                None if budget.stopped() => Integrals::stopped(Method::LeanPolar, budget.used),
+                // It does not apply: the adaptive polar path.
+                None => polar::polar(pred, truth, p, t, roi_radius, settings.tol, &mut budget)
+                    .unwrap_or_else(|| {
+                        cartesian(pred, truth, roi_radius, settings.tol, &mut budget)
+                    }),
+            }
         }
         _ => cartesian(pred, truth, roi_radius, settings.tol, &mut budget),
     };
@@ -425,7 +465,8 @@ mod tests {
         };
         for (method, expect) in [
             (Some(Method::Cartesian), Method::Cartesian),
-            (None, Method::Polar),
+            (None, Method::LeanPolar),
+            (Some(Method::Polar), Method::Polar),
         ] {
             let m = volume_metrics(&p, &t, 1.0, &VolumeSettings { method, ..s }).unwrap();
             let vp = PI * 0.09 * 0.5 / 3.0;

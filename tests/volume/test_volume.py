@@ -95,9 +95,9 @@ def test_offset_closed_forms_in_2d(pk, tk, R):
     off = (0.05, -0.03)
     R2 = R + 0.5  # keeps every rim inside the ROI after the shift
     exact = closed_form(_profile(*pk), _profile(*tk), 10.0)
-    for method, name in (("cartesian", "cartesian"), ("auto", "polar")):
+    for method, names in (("cartesian", ("cartesian",)), ("auto", ("lean_polar", "polar"))):
         m = volume_metrics(_field(*pk, off), _field(*tk, off), roi_radius=R2, tol=1e-10, method=method)
-        assert m.method == name and m.converged
+        assert m.method in names and m.converged
         got = np.array([m.v_pred, m.v_truth, m.v_overlap, m.v_under, m.v_over])
         np.testing.assert_allclose(got, exact, rtol=1e-9, atol=1e-11 * max(exact[:2]))
 
@@ -213,9 +213,9 @@ def test_offset_radial_against_brute_force(rng):
     ref1 = brute_force(_net_fn(mp, op), _net_fn(mt, ot), 1.0, 700)
     ref2 = brute_force(_net_fn(mp, op), _net_fn(mt, ot), 1.0, 1400)
     acc = np.abs(ref2 - ref1)  # the reference's own accuracy (midpoint error ~ h^2)
-    for method, name in (("cartesian", "cartesian"), ("auto", "polar")):
+    for method, names in (("cartesian", ("cartesian",)), ("auto", ("lean_polar", "polar")), ("polar", ("polar",))):
         m = volume_metrics(RadialDepth(mp, op), RadialDepth(mt, ot), tol=1e-9, method=method)
-        assert m.method == name and m.converged
+        assert m.method in names and m.converged
         got = np.array([m.v_pred, m.v_truth, m.v_overlap, m.v_under, m.v_over])
         assert np.all(np.abs(got - ref2) <= acc + 1e-12), (got, ref2, acc)
     assert np.max(acc) < 1e-4 * max(ref2[:2])  # the check is not vacuous
@@ -576,9 +576,9 @@ def test_offset_radial_pair_polar_against_high_precision_reference(rng):
     model = DepthModel([-2.5], [0.3], [1.1], 0.05, [0.0, 1.5], [0.0, 0.8])
     p, t = RadialDepth(model), RadialDepth(model, (0.31, -0.17), scale=0.8)
     ref = offset_radial_pair_integrals(p, t, 1.0, 24, 16, 3)
-    for tol in (1e-6, 1e-8):
-        m = volume_metrics(p, t, tol=tol)
-        assert m.method == "polar" and m.converged
+    for tol, method, name in ((1e-6, "auto", "lean_polar"), (1e-8, "auto", "lean_polar"), (1e-8, "polar", "polar")):
+        m = volume_metrics(p, t, tol=tol, method=method)
+        assert m.method == name and m.converged
         got = np.array([m.v_pred, m.v_truth, m.v_overlap, m.v_under, m.v_over])
         err = np.max(np.abs(got - ref)) / max(ref[:2])
         assert err <= tol, (tol, err)
