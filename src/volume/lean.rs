@@ -222,8 +222,8 @@ impl Antider {
         let mut stack = vec![(0.0, end, 0u32)];
         let mut pieces: Vec<(f64, f64, [f64; CH + 1], f64)> = Vec::new();
         let mut err = 0.0;
-        // Chebyshev points of the first kind.
-        let xs: [f64; CH] = std::array::from_fn(|k| (PI * (k as f64 + 0.5) / CH as f64).cos());
+        // Chebyshev points of the first kind and the DCT matrix, computed once per process.
+        let (xs, dct) = cheb_tables();
         let mut fscale = 0.0f64;
         while let Some((a, b, depth)) = stack.pop() {
             if b <= a {
@@ -237,10 +237,7 @@ impl Antider {
             }
             let mut c = [0.0; CH];
             for (j, cj) in c.iter_mut().enumerate() {
-                let mut acc = 0.0;
-                for (k, g) in gv.iter().enumerate() {
-                    acc += g * (PI * j as f64 * (k as f64 + 0.5) / CH as f64).cos();
-                }
+                let acc: f64 = gv.iter().zip(&dct[j]).map(|(g, w)| g * w).sum();
                 *cj = 2.0 * acc / CH as f64;
             }
             c[0] *= 0.5;
@@ -297,6 +294,19 @@ impl Antider {
     }
 }
 
+/// Chebyshev points of the first kind on [-1, 1] and cos(pi j (k + 1/2) / CH), built once.
+#[allow(clippy::type_complexity)]
+fn cheb_tables() -> &'static ([f64; CH], [[f64; CH]; CH]) {
+    static T: std::sync::OnceLock<([f64; CH], [[f64; CH]; CH])> = std::sync::OnceLock::new();
+    T.get_or_init(|| {
+        let xs = std::array::from_fn(|k| (PI * (k as f64 + 0.5) / CH as f64).cos());
+        let m = std::array::from_fn(|j| {
+            std::array::from_fn(|k| (PI * j as f64 * (k as f64 + 0.5) / CH as f64).cos())
+        });
+        (xs, m)
+    })
+}
+
 #[inline]
 fn clenshaw(c: &[f64; CH + 1], t: f64) -> f64 {
     let (mut b1, mut b2) = (0.0, 0.0);
@@ -312,6 +322,7 @@ fn clenshaw(c: &[f64; CH + 1], t: f64) -> f64 {
 /// from `x0`: (rho, B'(rho)).
 fn invert(
     b: &RadialField,
+    name: &'static str,
     v: f64,
     mut lo: f64,
     mut hi: f64,
@@ -325,7 +336,7 @@ fn invert(
     };
     let mut d = 0.0;
     for _ in 0..60 {
-        let (fx, dx) = prof_d(b, x, budget, "truth")?;
+        let (fx, dx) = prof_d(b, x, budget, name)?;
         d = dx;
         let g = fx - v;
         if g > 0.0 {
@@ -637,21 +648,9 @@ pub(super) fn lean(
             prof(b, rho_end, budget, nb)?.max(0.0)
         };
         let a_end_r = ka.unwrap_or(reach_a).min(reach_a);
-        // A^-1 by bisection on A > v (A decreasing).
+        // A^-1 (A decreasing), by the safeguarded Newton of `invert`.
         let a_inv = |v: f64, budget: &mut Budget| -> Option<f64> {
-            let (mut lo, mut hi) = (0.0, a_end_r);
-            for _ in 0..100 {
-                let m = 0.5 * (lo + hi);
-                if m <= lo || m >= hi {
-                    break;
-                }
-                if prof(a, m, budget, na)? > v {
-                    lo = m;
-                } else {
-                    hi = m;
-                }
-            }
-            Some(0.5 * (lo + hi))
+            Some(invert(a, na, v, 0.0, a_end_r, f64::NAN, budget)?.0)
         };
         let r_lo = if a0 > b0 { a_inv(b0, budget)? } else { 0.0 };
         let a_hi = prof(a, a_end_r, budget, na)?;
@@ -672,7 +671,7 @@ pub(super) fn lean(
                 } else {
                     p2
                 };
-                let (rho, bd) = invert(b, av, 0.0, rho_end, guess, budget)?;
+                let (rho, bd) = invert(b, nb, av, 0.0, rho_end, guess, budget)?;
                 last = [last[1], (r, rho)];
                 let kap = (r * r + nd * nd - rho * rho) / (2.0 * r.max(1e-300) * nd);
                 let tau = bd * (r * r + rho * rho - nd * nd) - 2.0 * r * rho * ad;
