@@ -1,3 +1,5 @@
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -64,3 +66,12 @@ def central_differences(pts, c, v, model, h=1e-6, **kwargs):
         qp = predict_cavity(pts, xp[:3], xp[3:], model, **kwargs)
         qm = predict_cavity(pts, xm[:3], xm[3:], model, **kwargs)
         yield j, (qp.points - qm.points) / (2 * h), qp, qm
+
+
+def modules_loaded_after(code: str) -> set[str]:
+    """The modules a fresh interpreter holds after running ``code`` (the import-cost tests)."""
+    out = subprocess.run(
+        [sys.executable, "-c", code + "\nimport sys\nprint(' '.join(sorted(sys.modules)))"],
+        capture_output=True, text=True, check=True, timeout=120,
+    )  # fmt: skip
+    return set(out.stdout.split())

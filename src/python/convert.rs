@@ -416,7 +416,7 @@ pub fn one_or_batch<const K: usize>(
     let v = a.as_array();
     match v.shape() {
         [k] if *k == K => finite_rows_of::<K>(arg, v.iter().copied(), 1),
-        [n, k] if *k == K => finite_rows_of::<K>(arg, v.iter().copied(), *n),
+        [_, k] if *k == K => finite_rows::<K>(arg, a),
         sh => Err(PyValueError::new_err(format!(
             "{arg}: expected ({K},) or (N, {K}), got {}",
             shape_str(sh)

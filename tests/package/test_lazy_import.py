@@ -4,19 +4,12 @@ import subprocess
 import sys
 
 import pytest
+from conftest import modules_loaded_after
 
 import cavityplan
 
 # Modules a plan call does not need at import: the OCT and dataset side, and what they import.
 NOT_ON_THE_RESECT_PATH = ("scipy", "cv2", "matplotlib", "tifffile", "cavityplan.dataset", "cavityplan.oct", "cavityplan.simulate")
-
-
-def _loaded_after(code: str) -> set[str]:
-    out = subprocess.run(
-        [sys.executable, "-c", code + "\nimport sys\nprint(' '.join(sorted(sys.modules)))"],
-        capture_output=True, text=True, check=True, timeout=120,
-    )  # fmt: skip
-    return set(out.stdout.split())
 
 
 @pytest.mark.parametrize(
@@ -28,13 +21,13 @@ def _loaded_after(code: str) -> set[str]:
     ],
 )
 def test_the_resect_path_does_not_import_the_dataset_side(code):
-    loaded = _loaded_after(code)
+    loaded = modules_loaded_after(code)
     bad = sorted(m for m in NOT_ON_THE_RESECT_PATH if m in loaded)
     assert not bad, f"{code!r} imported {bad}"
 
 
 def test_the_check_sees_an_eager_import():
-    assert "cavityplan.dataset" in _loaded_after("import cavityplan; cavityplan.CavityDataset")
+    assert "cavityplan.dataset" in modules_loaded_after("import cavityplan; cavityplan.CavityDataset")
 
 
 def test_every_public_name_resolves_and_is_listed():
