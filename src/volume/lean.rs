@@ -28,6 +28,7 @@
 //! curve passes near o); otherwise the caller uses [`super::polar`].
 
 use super::field::RadialField;
+use super::polar::circle_circle;
 use super::quad::{self, Budget, Lines, Q, ZERO};
 use super::{Integrals, Method};
 use std::f64::consts::PI;
@@ -775,21 +776,6 @@ pub(super) fn lean(
     }
     // Structural events: rays tangent to B's zero circle, the zero circles meeting each
     // other and the ROI circle.
-    let circle_circle = |p: [f64; 2], ra: f64, q: [f64; 2], rb_: f64| -> Vec<[f64; 2]> {
-        let dd = [q[0] - p[0], q[1] - p[1]];
-        let n = dd[0].hypot(dd[1]);
-        if n.is_nan() || n <= 0.0 || n >= ra + rb_ || n <= (ra - rb_).abs() {
-            return vec![];
-        }
-        let x = (n * n + ra * ra - rb_ * rb_) / (2.0 * n);
-        let h = (ra * ra - x * x).max(0.0).sqrt();
-        let (ex, ey) = (dd[0] / n, dd[1] / n);
-        let m = [p[0] + x * ex, p[1] + x * ey];
-        vec![
-            [m[0] - h * ey, m[1] + h * ex],
-            [m[0] + h * ey, m[1] - h * ex],
-        ]
-    };
     let o = b.offset;
     if let Some(k) = kb {
         if k < nd {

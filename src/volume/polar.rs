@@ -53,7 +53,7 @@ fn ray_circle(d: [f64; 2], e: [f64; 2], k: f64) -> Option<(f64, f64)> {
 }
 
 /// Intersections of the circles |x - p| = a and |x - q| = b.
-fn circle_circle(p: [f64; 2], a: f64, q: [f64; 2], b: f64) -> Vec<[f64; 2]> {
+pub(super) fn circle_circle(p: [f64; 2], a: f64, q: [f64; 2], b: f64) -> Vec<[f64; 2]> {
     let d = [q[0] - p[0], q[1] - p[1]];
     let n = d[0].hypot(d[1]);
     if n.is_nan() || n <= 0.0 || n >= a + b || n <= (a - b).abs() {
