@@ -292,6 +292,34 @@ def _resect_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: glibc ``mallopt`` parameters (malloc.h): M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD.
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+
+
+def _keep_freed_memory() -> bool:
+    """For ``cavityplan resect`` in its own process: glibc's malloc keeps the memory a plan
+    frees for the next allocation instead of giving it back to the kernel and faulting fresh
+    zeroed pages in again (the planner allocates and frees a grid-sized buffer per trial
+    composition: ~35 000 page faults, ~0.1 s of system time per 6 x 6 mm plan at 0.02 mm,
+    benches/bench_resect_cli.py). Allocations up to 32 MB (glibc's largest mmap threshold)
+    come from the heap, and the heap is not trimmed below 1 GB: the process ends after one
+    plan. Changes no result. False (nothing done) off glibc."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        if not hasattr(libc, "gnu_get_libc_version") or not hasattr(libc, "mallopt"):
+            return False  # musl or another libc: its own allocator, left alone
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20) == 1
+        ok &= libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30) == 1
+        ok &= libc.mallopt(_M_TOP_PAD, 64 << 20) == 1
+        return bool(ok)
+    except (OSError, AttributeError):
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["resect"] and "numpy" not in sys.modules:
@@ -307,5 +335,30 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def console_main() -> int:
+    """The ``cavityplan`` command (console script and ``python -m cavityplan``): :func:`main`
+    in a process of its own. For ``cavityplan resect`` (issue 12 times this call against the
+    peer's plan) the process also keeps the memory a plan frees (:func:`_keep_freed_memory`)
+    and, after a successful plan, ends with ``os._exit`` once stdout and stderr are flushed:
+    the plan file is already written and closed (``atomic_write``: written, closed, renamed),
+    so the interpreter's teardown (0.03-0.1 s: module and numpy clean-up) would do nothing
+    the caller can see. Any other subcommand, a failure, or an exception exits normally.
+    ``main`` itself never does either (tests and callers use it in their own process)."""
+    resect = sys.argv[1:2] == ["resect"]
+    if resect:
+        _keep_freed_memory()
+    code = main()
+    if resect and code == 0:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            return code  # a closed or broken stream: the normal exit reports it
+        if "logging" in sys.modules:
+            sys.modules["logging"].shutdown()
+        os._exit(0)
+    return code
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(console_main())
