@@ -35,8 +35,8 @@
 //!   Gauss-Newton iterations; every iterate is feasible, so every returned plan is.
 
 use super::predict::{
-    compose_cached, direction_tilt, height_map, tilt_direction, Composition, Grid, Params,
-    PassCache, Shot, SurfaceDepth,
+    compose_cached, direction_tilt, height_map, same_shot, tilt_direction, Composition, Grid,
+    Params, PassCache, Shot, SurfaceDepth,
 };
 use crate::error::{CoreError, Result};
 use clarabel::algebra::CscMatrix;
@@ -268,6 +268,13 @@ struct Ctx<'a, M: SurfaceDepth> {
     /// Crop nodes with a floor (L finite) and their index box [i0, i1, j0, j1).
     floor_nodes: Vec<usize>,
     floor_box: [usize; 4],
+    /// The guard's flat depths of the last composition's shots (the floor nodes each reaches,
+    /// and f there): a composition whose shots begin with the same shots (bit for bit) takes
+    /// them as they are (pure speed: the same values in the same order).
+    guard_shots: Vec<(Shot, Vec<usize>, Vec<f64>)>,
+    /// w(e) rho(e) of every node on the unmoved surface (e = z - t; 0 where z or t is unknown):
+    /// `evaluate` takes it at a node whose point has not moved (the same bits as computing it).
+    base_terms: Vec<f64>,
     /// First passes of the last composition's shots (`compose_cached`): an appended or removed
     /// shot recomputes only the shots after the first that changed.
     passes: PassCache,
@@ -368,7 +375,11 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 (self.t[idx], self.low[idx])
             };
             let e = p[2] - t;
-            cost += self.weight(e) * rho(e, self.s.delta);
+            cost += if !moved && p[2].to_bits() == self.z[idx].to_bits() {
+                self.base_terms[idx] // the same e, so the same term
+            } else {
+                self.weight(e) * rho(e, self.s.delta)
+            };
             if l.is_finite() && l > -1e8 {
                 min_slack = min_slack.min(p[2] - l);
             }
@@ -429,10 +440,24 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             self.guard_z[idx] = self.z[idx];
         }
         let [fi0, fi1, fj0, fj1] = self.floor_box;
-        let (mut idxs, mut ss, mut d, mut fp) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for shot in shots {
+        let keep = self
+            .guard_shots
+            .iter()
+            .zip(shots)
+            .take_while(|((a, _, _), b)| same_shot(a, b))
+            .count();
+        self.guard_shots.truncate(keep);
+        for (_, idxs, d) in &self.guard_shots {
+            for (q, &idx) in idxs.iter().enumerate() {
+                self.guard_z[idx] -= d[q]; // p + d v_z with v_z = -1
+            }
+        }
+        let (mut ss, mut fp) = (Vec::new(), Vec::new());
+        for shot in &shots[keep..] {
+            let (mut idxs, mut d) = (Vec::new(), Vec::new());
             let r = self.reach[shot.model];
             if r <= 0.0 || fi0 >= fi1 {
+                self.guard_shots.push((*shot, idxs, d));
                 continue;
             }
             let (cx, cy) = (shot.axis_point[0], shot.axis_point[1]);
@@ -472,6 +497,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             for (q, &idx) in idxs.iter().enumerate() {
                 self.guard_z[idx] -= d[q]; // p + d v_z with v_z = -1
             }
+            self.guard_shots.push((*shot, idxs, d));
         }
         let mut m = f64::INFINITY;
         for &idx in &self.floor_nodes {
@@ -1354,8 +1380,20 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         guard_z: Vec::new(),
         floor_nodes: Vec::new(),
         floor_box: [0; 4],
+        guard_shots: Vec::new(),
+        base_terms: Vec::new(),
         passes: PassCache::new(),
     };
+    cx.base_terms = (0..cx.g.len())
+        .map(|idx| {
+            let e = cx.z[idx] - cx.t[idx];
+            if e.is_finite() {
+                cx.weight(e) * rho(e, cx.s.delta)
+            } else {
+                0.0
+            }
+        })
+        .collect();
     {
         let (mut b, mut nodes) = ([usize::MAX, 0, usize::MAX, 0], Vec::new());
         for i in 0..cx.g.ny {

@@ -634,6 +634,10 @@ pub struct PassCache {
     /// same bits with any number of threads). On in [`PassCache::new`] (the planner's cache).
     pub parallel: bool,
     pub parallel_min_nodes: usize,
+    /// The surface's starting points (grid x, y and the heights) and their z range (finite
+    /// heights), for the key's surface: every composition starts from a copy.
+    base: Vec<[f64; 3]>,
+    base_zrange: (f64, f64),
 }
 
 /// Rows per task of the parallel first pass.
@@ -648,6 +652,8 @@ impl Default for PassCache {
             reused: 0,
             parallel: true,
             parallel_min_nodes: 4096,
+            base: Vec::new(),
+            base_zrange: (f64::INFINITY, f64::NEG_INFINITY),
         }
     }
 }
@@ -658,7 +664,8 @@ impl PassCache {
     }
 }
 
-fn same_shot(a: &Shot, b: &Shot) -> bool {
+/// The same shot, bit for bit (model, axis point, direction).
+pub fn same_shot(a: &Shot, b: &Shot) -> bool {
     a.model == b.model
         && a.axis_point
             .iter()
@@ -701,7 +708,15 @@ pub fn compose_cached<M: SurfaceDepth>(
     if reach.len() != nets.len() {
         return Err(CoreError::arg("reach", "one reach radius per model"));
     }
-    if z.iter().any(|v| v.is_infinite()) {
+    // A cache that already holds this surface's starting points checked it when it took them.
+    let checked = cache.as_deref().is_some_and(|pc| {
+        !pc.base.is_empty()
+            && pc
+                .key
+                .as_ref()
+                .is_some_and(|k| k.0 == *grid && k.1 == z.as_ptr() as usize && k.2 == z.len())
+    });
+    if !checked && z.iter().any(|v| v.is_infinite()) {
         return Err(CoreError::arg("surface", "contains an infinite height"));
     }
     for (k, s) in shots.iter().enumerate() {
@@ -722,6 +737,7 @@ pub fn compose_cached<M: SurfaceDepth>(
                 pc.key = Some(key);
                 pc.shots.clear();
                 pc.passes.clear();
+                pc.base.clear();
             }
             let n = pc
                 .shots
@@ -741,21 +757,37 @@ pub fn compose_cached<M: SurfaceDepth>(
         .as_deref()
         .map_or((false, 0), |pc| (pc.parallel, pc.parallel_min_nodes));
     let (nx, ny) = (grid.nx, grid.ny);
-    let mut pts: Vec<[f64; 3]> = Vec::with_capacity(grid.len());
-    let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
-    for i in 0..ny {
-        for j in 0..nx {
-            let h = z[i * nx + j];
-            if h.is_finite() {
-                zmin = zmin.min(h);
-                zmax = zmax.max(h);
+    // The starting points and their z range: the cache's copy when it has one for this surface
+    // (the same values, computed once per surface instead of once per composition).
+    let base = cache
+        .as_deref()
+        .filter(|pc| !pc.base.is_empty())
+        .map(|pc| (pc.base.clone(), pc.base_zrange));
+    let (mut pts, (mut zmin, zmax)) = match base {
+        Some(b) => b,
+        None => {
+            let mut pts: Vec<[f64; 3]> = Vec::with_capacity(grid.len());
+            let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
+            for i in 0..ny {
+                for j in 0..nx {
+                    let h = z[i * nx + j];
+                    if h.is_finite() {
+                        zmin = zmin.min(h);
+                        zmax = zmax.max(h);
+                    }
+                    pts.push([grid.x(j), grid.y(i), h]);
+                }
             }
-            pts.push([grid.x(j), grid.y(i), h]);
+            if !zmin.is_finite() {
+                return Err(CoreError::arg("surface", "has no known height (all NaN)"));
+            }
+            if let Some(pc) = cache.as_deref_mut() {
+                pc.base = pts.clone();
+                pc.base_zrange = (zmin, zmax);
+            }
+            (pts, (zmin, zmax))
         }
-    }
-    if !zmin.is_finite() {
-        return Err(CoreError::arg("surface", "has no known height (all NaN)"));
-    }
+    };
     let per = params.per_shot();
     let mut tangents: Vec<Patch> = Vec::with_capacity(per * shots.len());
     let mut owner: Vec<usize> = Vec::new(); // shot of each tangent
@@ -937,7 +969,8 @@ pub fn compose_cached<M: SurfaceDepth>(
             any
         };
         if slope && !cached {
-            if parallel && bx.count() >= parallel_min {
+            // (One thread: the serial loop, without the chunks' copies; the same entries.)
+            if parallel && bx.count() >= parallel_min && rayon::current_num_threads() > 1 {
                 // Rows in fixed chunks on rayon's pool, joined in row order: the same entries
                 // in the same order as the serial loop, whatever the thread count.
                 let rows: Vec<usize> = (bx.i0..bx.i1).collect();

@@ -614,4 +614,23 @@ fn a_cache_used_on_another_surface_starts_afresh() {
     let a = compose(&g, &z2, &s, &[&m], &r, Params::None, false).unwrap();
     assert_same_composition(&a, &b, "other surface");
     assert_eq!(cache.reused, 0);
+    // A warm cache does not skip the check of another surface (the starting points it keeps
+    // are the checked surface's only).
+    let mut z3 = z2.clone();
+    z3[7] = f64::INFINITY;
+    let e = compose_cached(
+        &g,
+        &z3,
+        &s,
+        &[&m],
+        &r,
+        Params::None,
+        false,
+        Some(&mut cache),
+    );
+    assert!(e.is_err_and(|e| e.to_string().contains("infinite")));
+    // And the same surface again after it: the bits of a fresh composition.
+    let c = compose_cached(&g, &z, &s, &[&m], &r, Params::None, false, Some(&mut cache)).unwrap();
+    let d = compose(&g, &z, &s, &[&m], &r, Params::None, false).unwrap();
+    assert_same_composition(&d, &c, "back to the first surface");
 }
