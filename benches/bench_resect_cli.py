@@ -12,8 +12,12 @@ For every case of a resection-study folder (the cases ``simulate-resection`` wro
   dropped; one untimed call first writes the cache);
 
 and prints the ratios peer / ours and peer / ours-CLI with the load average before and after.
+The CLI call is also timed with ``RAYON_NUM_THREADS=1`` (our core on one thread, as the peer
+runs; column ``CLI1``). With ``--repeat N`` the whole sequence runs N times, interleaved (case
+by case, round after round), and a summary gives each case's spread (min, median, max) of
+peer / CLI and peer / CLI1 over the rounds.
 
-    python benches/bench_resect_cli.py STUDY_DIR [--cases 05-skim 08-vessel] [--repeat 1]
+    python benches/bench_resect_cli.py STUDY_DIR [--cases 05-skim 08-vessel] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -35,6 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-shots", type=int, default=60)
     ap.add_argument("--floor-margin", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat", type=int, default=1, help="rounds over the cases, interleaved (default 1)")
     a = ap.parse_args(argv)
     import cavityplan
     from cavityplan.experiments.peer_mpc import PeerSettings, plan_peer
@@ -49,9 +55,10 @@ def main(argv=None) -> int:
     print(f"load average before: {os.getloadavg()}, cores {os.cpu_count()}")
     rows = []
     env = cli_env()
+    env1 = {**env, "RAYON_NUM_THREADS": "1"}
     warm = False
     with tempfile.TemporaryDirectory() as tmp:
-        for case in cases:
+        for rnd, case in ((r, c) for r in range(max(1, a.repeat)) for c in cases):
             cj = json.loads((case / "case.json").read_text(encoding="utf-8"))
             files = [mdir / f"{s}-H1.json" for s in cj["settings"]]
             models = [cavityplan.DepthModel.load(f) for f in files]
@@ -92,24 +99,34 @@ def main(argv=None) -> int:
             if not warm:
                 subprocess.run(cmd, capture_output=True, text=True, env=env)
                 warm = True
-            t = time.perf_counter()
-            r = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            t_cli = time.perf_counter() - t
-            if r.returncode != 0:
-                raise RuntimeError(f"cavityplan resect failed on {case.name}: {r.stderr[-400:]}")
-            rows.append((case.name, t_peer, t_ours, t_cli, ours, peer))
+            t_cli = {}
+            for name, e in (("CLI", env), ("CLI1", env1)):
+                t = time.perf_counter()
+                r = subprocess.run(cmd, capture_output=True, text=True, env=e)
+                t_cli[name] = time.perf_counter() - t
+                if r.returncode != 0:
+                    raise RuntimeError(f"cavityplan resect failed on {case.name}: {r.stderr[-400:]}")
+            rows.append((case.name, t_peer, t_ours, t_cli["CLI"], t_cli["CLI1"]))
             ph = " ".join(f"{k} {v:.3f}" for k, v in ours.phase_s.items())
             print(
-                f"{case.name:13s} peer {t_peer:6.3f} s ({len(peer.shots):2d} shots, dice {peer.predicted_metrics.dice:.3f})  "
+                f"[{rnd + 1}] {case.name:13s} peer {t_peer:6.3f} s ({len(peer.shots):2d} shots, dice {peer.predicted_metrics.dice:.3f})  "
                 f"ours {t_ours:6.3f} s ({len(ours.shots):2d} shots, dice {ours.metrics.dice:.3f}; core {ours.time_s:.3f}: {ph})  "
-                f"CLI {t_cli:6.3f} s  peer/ours {t_peer / t_ours:5.2f}  peer/CLI {t_peer / t_cli:5.2f}",
+                f"CLI {t_cli['CLI']:6.3f} s  CLI1 {t_cli['CLI1']:6.3f} s  peer/ours {t_peer / t_ours:5.2f}  "
+                f"peer/CLI {t_peer / t_cli['CLI']:5.2f}  peer/CLI1 {t_peer / t_cli['CLI1']:5.2f}  load {os.getloadavg()[0]:.1f}",
                 flush=True,
             )
     print(f"load average after: {os.getloadavg()}")
     if rows:
         print(
-            f"smallest peer/ours {min(r[1] / r[2] for r in rows):.2f}, smallest peer/CLI {min(r[1] / r[3] for r in rows):.2f}"
+            f"smallest peer/ours {min(r[1] / r[2] for r in rows):.2f}, smallest peer/CLI {min(r[1] / r[3] for r in rows):.2f}, "
+            f"smallest peer/CLI1 {min(r[1] / r[4] for r in rows):.2f}"
         )
+    if a.repeat > 1:
+        print("per case over the rounds, min / median / max: CLI s, peer/CLI, CLI1 s, peer/CLI1")
+        for c in cases:
+            mine = [r for r in rows if r[0] == c.name]
+            cols = [[r[3] for r in mine], [r[1] / r[3] for r in mine], [r[4] for r in mine], [r[1] / r[4] for r in mine]]
+            print(f"  {c.name:13s} " + "   ".join(" / ".join(f"{f(v):.2f}" for f in (min, statistics.median, max)) for v in cols))
     return 0
 
 
