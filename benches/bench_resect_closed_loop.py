@@ -58,6 +58,7 @@ def main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="first N cases of each set")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", action="append", default=None, help="StudySettings fields, name=value[,name=value] (repeatable: one row each)")
+    ap.add_argument("--per-case", action="store_true", help="also print each run (case, dice, floor violation, shots, plan time)")
     a = ap.parse_args(argv)
     from cavityplan import DepthModel
     from cavityplan.experiments import resection as study
@@ -97,6 +98,8 @@ def main(argv=None) -> int:
                         cs = a.seed * 10007 + ci
                         rec, _, _ = study.run_method(method, case, models, names, st, seed=cs, out_dir=Path(tmp) / f"{ci}", peer=peer, scan_seed=cs, tissue=tissue)
                         rows.append(rec)
+                        if a.per_case:
+                            print(f"    {case.name} ({mm} {extra}, {method}, seed {cs}): dice {rec['dice']:.4f}, overcut {rec['overcut_mm3']:.4f}, undercut {rec['undercut_mm3']:.4f}, floor violation {rec['floor_violation_mm3']:.2e} mm^3 (max {rec['max_violation_depth_mm']:.4f} mm), {rec['shots']} shots, plan {rec['plan_time_total_s']:.3f} s (first call {(rec['plan_time_s'] or [0])[0]:.3f} s)", flush=True)
                         if rec["depth_corrections"]:
                             gains += rec["depth_corrections"][-1]["gains"]
                     dt = time.perf_counter() - t0

@@ -134,6 +134,40 @@ PLAN_VERSION = 1
 FALLBACK_MARGIN_MM = 0.05
 #: The derived margin is this many times the largest validation RMSE of the models.
 MARGIN_RMSE_FACTOR = 2.0
+#: Relative floor margin used when no model file carries a measured error: the margin at a floor
+#: node grows by this fraction of the depth the plan cuts there (docs/resection-planner.md).
+FLOOR_MARGIN_REL = 0.1
+
+
+def relative_rmse(model) -> float | None:
+    """The model's measured error relative to its depth: :func:`measured_rmse` over the flat
+    depth at the beam axis f(0) (None without a measured error or with f(0) <= 0)."""
+    r = measured_rmse(model)
+    if r is None:
+        return None
+    d0 = float(np.ravel(model.depth_on_surface(np.array([0.0]), np.array([1.0])))[0])
+    return r / d0 if np.isfinite(d0) and d0 > 0 else None
+
+
+def effective_floor(surface_z, floor_z, margin_mm: float, margin_rel: float):
+    """The lowest height a plan may take each node to: ``floor + margin_mm + margin_rel x r``
+    with ``r`` the depth cut at the node, solved for the final height.
+
+    A node at height z cut by r ends at z - r; keeping z - (1 + rel) r >= floor + margin (the
+    cut may be ``margin_rel`` deeper than predicted and still leave ``margin_mm``) is
+    r <= (z - floor - margin) / (1 + rel), so the bound is the constant
+    ``z - (z - floor - margin) / (1 + rel)`` per node (``floor + margin`` where that is at or
+    above z, or z is unknown). NaN where there is no floor.
+    """
+    z = np.asarray(surface_z, dtype=np.float64)
+    f = np.asarray(floor_z, dtype=np.float64)
+    base = f + float(margin_mm)
+    room = z - base
+    with np.errstate(invalid="ignore"):
+        grow = np.isfinite(room) & (room > 0)
+    out = base.copy()
+    out[grow] = z[grow] - room[grow] / (1.0 + float(margin_rel))
+    return out
 
 
 def _setting_name(path) -> str:
@@ -203,8 +237,9 @@ class ResectionPlan:
     status, success, message
         How the run ended (``converged``, ``nothing_to_remove``: success; ``max_shots``,
         ``max_iterations``: a limit stopped it).
-    floor_margin_mm, margin_source
-        The safety margin kept above the floor and where it came from.
+    floor_margin_mm, floor_margin_rel, margin_source
+        The safety margin kept above the floor (fixed part, mm; relative part, a fraction of
+        the depth cut at a floor node) and where it came from.
     unreachable_mm3
         Target volume below the floor plus margin, left uncut.
     nit, nfev, insertions, removals, reseats, lookaheads, qp_solves, cost, cost_empty, time_s
@@ -231,6 +266,7 @@ class ResectionPlan:
                 "success": self.success,
                 "message": self.message,
                 "floor_margin_mm": self.floor_margin_mm,
+                "floor_margin_rel": self.floor_margin_rel,
                 "margin_source": self.margin_source,
                 "unreachable_mm3": self.unreachable_mm3,
                 "max_tilt_deg": self.max_tilt_deg,
@@ -270,6 +306,7 @@ def plan_resection(
     max_shots: int = 60,
     max_tilt_deg: float = 0.0,
     floor_margin_mm: float | None = None,
+    floor_margin_rel: float | None = None,
     overcut_weight: float = 1.0,
     delta_mm: float = 0.005,
     min_gain_mm3: float | None = None,
@@ -285,7 +322,8 @@ def plan_resection(
     undercut + ``overcut_weight`` x overcut over all shots jointly (greedy insertion trying every
     model, projected Gauss-Newton with the floor as linear inequalities, removal and re-seating
     of shots that do not pay); every returned plan keeps the predicted surface at or above
-    ``floor + margin`` (nodes already below it are not lowered).
+    ``floor + margin + floor_margin_rel x (the depth cut at the node)`` (nodes already below
+    it are not lowered).
 
     Parameters
     ----------
@@ -302,6 +340,13 @@ def plan_resection(
         Safety margin above the floor (mm). Default: ``MARGIN_RMSE_FACTOR`` x the largest
         measured validation RMSE of the models (:func:`measured_rmse`), else
         ``FALLBACK_MARGIN_MM``; reported on the result.
+    floor_margin_rel : float, optional
+        Relative part of the margin (0..10): at a floor node the plan keeps
+        ``floor_margin_mm + floor_margin_rel x`` the depth it cuts there, so a cut up to that
+        fraction deeper than predicted still keeps ``floor_margin_mm``
+        (:func:`effective_floor`); 0: the fixed margin alone. Default: ``MARGIN_RMSE_FACTOR``
+        x the largest measured error of the models relative to their depth at the axis
+        (:func:`relative_rmse`), else ``FLOOR_MARGIN_REL``; reported on the result.
     overcut_weight, delta_mm, min_gain_mm3, max_iter, refine_iter, reseat_passes
         Cost weight of overcut, pseudo-Huber scale (mm), the smallest cost decrease for which a
         shot pays (mm^3; default 1e-3 of the empty plan's cost), the Gauss-Newton iteration
@@ -356,6 +401,26 @@ def plan_resection(
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"floor_margin_mm: must be finite and >= 0, got {floor_margin_mm!r}")
         source = "set by the caller"
+    if floor_margin_rel is None:
+        rr = [r for r in (relative_rmse(m) for m in dms) if r is not None]
+        if rr:
+            rel = MARGIN_RMSE_FACTOR * max(rr)
+            rel_source = f"{MARGIN_RMSE_FACTOR:g} x the largest validation RMSE of the models relative to their depth at the axis ({max(rr):.4f})"
+        else:
+            rel = FLOOR_MARGIN_REL
+            rel_source = "fallback: no model file carries a measured error"
+    else:
+        rel = floor_margin_rel
+        if isinstance(rel, bool) or not isinstance(rel, (int, float, np.integer, np.floating)) or not (np.isfinite(rel) and 0 <= rel <= 10):
+            raise ValueError(f"floor_margin_rel: must be a number in [0, 10], got {floor_margin_rel!r}")
+        rel_source = "set by the caller"
+    rel = float(rel)
+    source += f"; plus {rel:.4g} x the depth cut at each floor node ({rel_source})"
+    core_margin = margin
+    if fz is not None and rel > 0:
+        # the per-node bound folds both parts of the margin into the floor the core sees
+        fz = np.ascontiguousarray(effective_floor(surface.z, fz, margin, rel))
+        core_margin = 0.0
     for name, v in (("max_shots", max_shots), ("max_iter", max_iter), ("refine_iter", refine_iter), ("reseat_passes", reseat_passes), ("lookahead", lookahead)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
@@ -368,7 +433,7 @@ def plan_resection(
         nets,
         max_shots=int(max_shots),
         max_tilt_deg=float(max_tilt_deg),
-        floor_margin=margin,
+        floor_margin=core_margin,
         overcut_weight=float(overcut_weight),
         delta=float(delta_mm),
         min_gain=None if min_gain_mm3 is None else float(min_gain_mm3),
@@ -393,6 +458,7 @@ def plan_resection(
         success=bool(r["success"]),
         message=r["message"],
         floor_margin_mm=margin,
+        floor_margin_rel=rel,
         margin_source=source,
         unreachable_mm3=float(r["unreachable_mm3"]),
         max_tilt_deg=float(max_tilt_deg),
@@ -445,13 +511,14 @@ def resect_main(args) -> int:
         max_shots=args.max_shots,
         max_tilt_deg=args.max_tilt_deg,
         floor_margin_mm=args.floor_margin,
+        floor_margin_rel=args.floor_margin_rel,
     )
     plan.save(out, overwrite=args.overwrite)
     print(f"plan: {len(plan.shots)} shot(s), status {plan.status} ({plan.message})")
     for k, s in enumerate(plan.shots):
         c, v = s["center_mm"], s["incident_vector"]
         print(f"  {k:3d}  model {s['model']} ({plan.models[s['model']]['name']})  center ({c[0]:+.4f}, {c[1]:+.4f}, {c[2]:+.4f}) mm  v ({v[0]:+.4f}, {v[1]:+.4f}, {v[2]:+.4f})")
-    print(f"floor margin {plan.floor_margin_mm:.4f} mm ({plan.margin_source}); unreachable {plan.unreachable_mm3:.4f} mm^3; plan time {plan.time_s:.3f} s")
+    print(f"floor margin {plan.floor_margin_mm:.4f} mm + {plan.floor_margin_rel:.4g} x the cut ({plan.margin_source}); unreachable {plan.unreachable_mm3:.4f} mm^3; plan time {plan.time_s:.3f} s")
     print("predicted: " + json.dumps(plan.metrics.to_dict()))
     print(f"wrote {out}")
     return 0
@@ -473,6 +540,7 @@ def add_resect_parser(sub) -> None:
     r.add_argument("--max-shots", type=number(int, min=0, max=100000, what="a shot count (integer)"), default=60, metavar="N", help="most shots in the plan (default 60)")
     r.add_argument("--max-tilt-deg", type=number(float, min=0.0, max=60.0, what="a tilt in degrees"), default=0.0, metavar="A", help="largest beam tilt from the vertical, degrees (default 0: vertical)")
     r.add_argument("--floor-margin", type=number(float, min=0.0, what="a margin in mm"), default=None, metavar="MM", help="safety margin above the floor, mm (default: 2 x the models' validation RMSE, else 0.05)")
+    r.add_argument("--floor-margin-rel", type=number(float, min=0.0, max=10.0, what="a fraction of the cut"), default=None, metavar="REL", help=f"relative margin: at a floor node also keep this fraction of the depth cut there (default: 2 x the models' validation RMSE relative to their depth at the axis, else {FLOOR_MARGIN_REL:g}; 0: the fixed margin only)")
     r.add_argument("--out", required=True, metavar="PLAN.json", help="plan file to write")
     r.add_argument("--overwrite", action="store_true", help="replace an existing plan file")
     r.add_argument("--no-progress", action="store_true", help="no progress bars (reconstruction of a scan folder)")

@@ -130,7 +130,7 @@ def test_floor_is_never_crossed_and_what_lies_below_it_is_reported(tmp_path):
     X, Y = s0.grid()
     target = s0.with_z(np.where((np.abs(X) < 0.5) & (np.abs(Y) < 0.5), 0.1 - 0.2, np.nan))
     floor = s0.with_z(np.where(X < 0, 0.1 - 0.08, np.nan))
-    p = plan_resection(s0, target, models, floor=floor, floor_margin_mm=0.01)
+    p = plan_resection(s0, target, models, floor=floor, floor_margin_mm=0.01, floor_margin_rel=0.0)
     assert len(p.shots) > 0
     f = floor.z
     has = np.isfinite(f)
@@ -138,7 +138,7 @@ def test_floor_is_never_crossed_and_what_lies_below_it_is_reported(tmp_path):
     assert p.metrics.floor_violation_mm3 == 0.0
     want = np.sum(np.isfinite(target.z) & has) * 0.13 * s0.cell_area
     assert p.unreachable_mm3 == pytest.approx(want, rel=1e-9)
-    assert p.floor_margin_mm == 0.01 and p.margin_source == "set by the caller"
+    assert p.floor_margin_mm == 0.01 and p.margin_source.startswith("set by the caller")
     # The plan file: the spec's keys, models by name and file, no silent overwrite.
     out = p.save(tmp_path / "plan.json")
     import json
@@ -151,6 +151,47 @@ def test_floor_is_never_crossed_and_what_lies_below_it_is_reported(tmp_path):
         p.save(out)
 
 
+def test_relative_floor_margin_keeps_a_deeper_cut_above_the_floor():
+    # floor_margin_rel: at a floor node the plan keeps floor + margin + rel x (its cut there), so
+    # the same shots fired (1 + rel) x deeper (vertical shots without a slope term: the cut
+    # scales exactly) still keep the fixed margin; the fixed margin alone does not.
+    from cavityplan.resection import effective_floor, scale_depth_model
+
+    models = [crater_model(), crater_model(0.08, 0.6)]
+    s0 = _field()
+    X, Y = s0.grid()
+    target = s0.with_z(np.where((np.abs(X) < 0.5) & (np.abs(Y) < 0.5), 0.1 - 0.2, np.nan))
+    floor = s0.with_z(np.where(X < 0, 0.1 - 0.12, np.nan))
+    m, rel = 0.01, 0.25
+    has = np.isfinite(floor.z)
+    p = plan_resection(s0, target, models, floor=floor, floor_margin_mm=m, floor_margin_rel=rel)
+    assert len(p.shots) > 0 and p.success, p.message
+    cut = s0.z - p.predicted.z
+    assert np.min(p.predicted.z[has] - floor.z[has] - m - rel * cut[has]) >= -1e-12
+    assert np.max(cut[has]) > 0.05  # the plan does cut over the floor
+    deeper = predict_shots(s0, p.shots, [scale_depth_model(mo, 1.0 + rel) for mo in models])
+    assert np.min(deeper.z[has] - floor.z[has]) >= m - 1e-9
+    p0 = plan_resection(s0, target, models, floor=floor, floor_margin_mm=m, floor_margin_rel=0.0)
+    deeper0 = predict_shots(s0, p0.shots, [scale_depth_model(mo, 1.0 + rel) for mo in models])
+    assert np.min(deeper0.z[has] - floor.z[has]) < m - 0.005
+    # What is left: the target below z - (z - floor - m) / (1 + rel), in closed form.
+    want = np.sum(np.isfinite(target.z) & has) * (0.2 - (0.12 - m) / (1 + rel)) * s0.cell_area
+    assert p.unreachable_mm3 == pytest.approx(want, rel=1e-9)
+    assert p.floor_margin_mm == m and p.floor_margin_rel == rel and "depth cut" in p.margin_source
+    assert p.to_dict()["planner"]["floor_margin_rel"] == rel
+    # The rule itself: unknown floor stays unknown, a node at or below floor + margin (or of
+    # unknown height) gets floor + margin, rel = 0 is the fixed margin.
+    z = np.array([1.0, 1.0, 0.2, np.nan, 1.0])
+    f = np.array([0.0, np.nan, 0.5, 0.0, 0.9])
+    e = effective_floor(z, f, 0.1, 0.5)
+    assert e[0] == pytest.approx(1.0 - 0.9 / 1.5) and np.isnan(e[1])
+    assert e[2] == pytest.approx(0.6) and e[3] == pytest.approx(0.1) and e[4] == pytest.approx(1.0)
+    assert np.allclose(effective_floor(z, f, 0.1, 0.0), f + 0.1, equal_nan=True)
+    for bad in (-0.1, float("nan"), True, "0.1"):
+        with pytest.raises(ValueError, match="floor_margin_rel"):
+            plan_resection(s0, target, models, floor=floor, floor_margin_rel=bad)
+
+
 def test_margin_is_derived_from_the_models_measured_error():
     m = crater_model()
     m.fit_info_ = {"val_mse_mm2": [0.01, 0.0004, 0.0009]}
@@ -159,6 +200,12 @@ def test_margin_is_derived_from_the_models_measured_error():
     p = plan_resection(s0, target, [m], floor=s0.with_z(np.full(s0.shape, -0.5)), max_shots=1)
     assert p.floor_margin_mm == pytest.approx(2 * 0.02)
     assert "validation RMSE" in p.margin_source
+    # The relative part: 2 x RMSE over the depth at the axis (0.15 mm for this crater).
+    assert p.floor_margin_rel == pytest.approx(2 * 0.02 / 0.15, rel=1e-6)
+    assert "relative to their depth" in p.margin_source
+    # Without a measured error: the fallback.
+    q = plan_resection(s0, target, [crater_model()], floor=s0.with_z(np.full(s0.shape, -0.5)), max_shots=1)
+    assert q.floor_margin_rel == cavityplan.resection.FLOOR_MARGIN_REL and "fallback" in q.margin_source
 
 
 def test_bad_input_gives_clear_errors_or_the_empty_plan(tmp_path):
@@ -206,6 +253,13 @@ def test_cli_resect_writes_the_plan_and_refuses_to_overwrite(tmp_path, capsys):
     assert main(argv) == 2
     assert "exists" in capsys.readouterr().err
     assert main(argv + ["--overwrite"]) == 0
+    assert d["planner"]["floor_margin_rel"] == 0.1  # the fallback (these models carry no fit)
+    assert main(argv + ["--overwrite", "--floor-margin-rel", "0.3"]) == 0
+    assert json.loads((tmp_path / "plan.json").read_text())["planner"]["floor_margin_rel"] == 0.3
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(argv + ["--overwrite", "--floor-margin-rel", "-1"])
+    assert "--floor-margin-rel" in capsys.readouterr().err
 
 
 def test_tilted_plan_keeps_the_tilt_limit_the_floor_and_its_own_prediction():

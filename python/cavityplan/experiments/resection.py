@@ -77,6 +77,10 @@ class StudySettings:
     max_shots : shot limit of a whole resection (each plan call gets what is left).
     floor_margin_mm : safety margin above the floor (both planners; ``None``: ours derives
         its own and the peer uses ``peer_floor_margin_mm``).
+    floor_margin_rel : ours only: the relative part of our margin (``plan_resection``'s
+        ``floor_margin_rel``: at a floor node also this fraction of the depth the plan cuts
+        there; ``None``: derived from the models' measured error). The peer keeps its
+        published constant margin.
     shots_per_round : shots fired between two scans in the closed loop.
     max_rounds : scans + replans of the closed loop (the last round fires all that is left).
     max_tilt_deg : tilt limit of both planners.
@@ -102,6 +106,7 @@ class StudySettings:
 
     max_shots: int = 60
     floor_margin_mm: float | None = 0.05
+    floor_margin_rel: float | None = None  # derived (docs/resection-planner.md, "Safety margin")
     shots_per_round: int = 3
     max_rounds: int = 4
     max_tilt_deg: float = 0.0
@@ -147,6 +152,12 @@ class StudySettings:
         ):
             raise ValueError(
                 f"StudySettings.floor_margin_mm: expected a number >= 0 or None, got {self.floor_margin_mm!r}"
+            )
+        if self.floor_margin_rel is not None and (isinstance(self.floor_margin_rel, bool) or not isinstance(self.floor_margin_rel, (int, float)) or not (
+            math.isfinite(self.floor_margin_rel) and 0 <= self.floor_margin_rel <= 10
+        )):
+            raise ValueError(
+                f"StudySettings.floor_margin_rel: expected a number in [0, 10] or None, got {self.floor_margin_rel!r}"
             )
         if not (0 <= self.max_tilt_deg < 90):
             raise ValueError(
@@ -280,6 +291,7 @@ def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int
         overcut_weight=st.overcut_weight if overcut_weight is None else overcut_weight,
         reseat_passes=st.reseat_passes if reseat_passes is None else reseat_passes,
         lookahead=st.lookahead,
+        floor_margin_rel=st.floor_margin_rel,
     )
     if st.floor_margin_mm is not None:
         kw["floor_margin_mm"] = st.floor_margin_mm
@@ -290,7 +302,11 @@ def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int
 
     c, v, m = normalize_shots(r.shots, len(models))
     shots = list(zip(c, v, m))
-    return shots, r.predicted, dt, {"status": str(r.status), "success": bool(r.success)}
+    return shots, r.predicted, dt, {"status": str(r.status), "success": bool(r.success), "floor_margin_rel": float(r.floor_margin_rel)}
+
+
+def _rel_text(rel) -> str:
+    return "2 x the models' relative validation RMSE" if rel is None else f"{rel:g}"
 
 
 def _plan_peer(peer, surface, target, models, floor, st: StudySettings, max_shots: int, seed: int, *, overcut_weight=None):
@@ -507,6 +523,8 @@ def time_cli(case: Case, model_files, st: StudySettings, out_dir: Path) -> float
     cmd += ["--max-shots", str(st.max_shots), "--max-tilt-deg", str(st.max_tilt_deg)]
     if st.floor_margin_mm is not None:
         cmd += ["--floor-margin", str(st.floor_margin_mm)]
+    if st.floor_margin_rel is not None:
+        cmd += ["--floor-margin-rel", str(st.floor_margin_rel)]
     cmd += ["--out", str(plan), "--overwrite"]
     env = cli_env()
     if not _CLI_WARM:  # one untimed call writes the bytecode an installed package has
@@ -588,7 +606,7 @@ def table_markdown(record: dict) -> str:
         "",
         f"Command: `{record['command']}`; commit {record['commit']}; {record['date']}; host {record['host']['cores']} cores, "
         f"load average {record['host']['load_before']} before / {record['host']['load_after']} after.",
-        f"Shot limit {st['max_shots']}, floor margin {st['floor_margin_mm']} mm, closed loop {st['shots_per_round']} shots per round "
+        f"Shot limit {st['max_shots']}, floor margin {st['floor_margin_mm']} mm (ours also {_rel_text(st.get('floor_margin_rel'))} x the cut at a floor node), closed loop {st['shots_per_round']} shots per round "
         f"and at most {st['max_rounds']} rounds, tilt <= {st['max_tilt_deg']} deg; peer N = {st['peer_samples']}, H = {st['peer_horizon']}.",
         "Scores: `resection_metrics` on the simulated post surface (physics, not the model).",
         "",
