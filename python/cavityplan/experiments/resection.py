@@ -95,8 +95,8 @@ class StudySettings:
         B-scans along y; the renderer's defaults).
     gain_prior_shots : prior strength of the closed loop's depth correction (``cl``,
         ``peer-clc``; :func:`cavityplan.resection.estimate_depth_gains`).
-    overcut_weight, lookahead : ``overcut_weight`` and ``lookahead`` of our planner
-        (``plan_resection``).
+    overcut_weight, lookahead, ftol, delta_mm : ``overcut_weight``, ``lookahead``, ``ftol``
+        and ``delta_mm`` of our planner (``plan_resection``; ``None``: its default).
     reseat_passes, replan_reseat_passes : ``reseat_passes`` of our first plan call and of our
         closed loop's later (replanning) calls.
     residual_rounds : closed loop only (ours and the peer's): rounds after the main rounds (after
@@ -126,6 +126,8 @@ class StudySettings:
     replan_reseat_passes: int = 0
     residual_rounds: int = 0
     residual_overcut_weight: float = 1.0
+    ftol: float | None = None
+    delta_mm: float | None = None
 
     def validate(self) -> None:
         for name in (
@@ -143,6 +145,10 @@ class StudySettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"StudySettings.{name}: expected an integer >= 0, got {v!r}")
+        for name in ("ftol", "delta_mm"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0)):
+                raise ValueError(f"StudySettings.{name}: expected a finite number > 0 or None, got {v!r}")
         for name in ("overcut_weight", "residual_overcut_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
@@ -293,6 +299,10 @@ def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int
         lookahead=st.lookahead,
         floor_margin_rel=st.floor_margin_rel,
     )
+    if st.ftol is not None:
+        kw["ftol"] = st.ftol
+    if st.delta_mm is not None:
+        kw["delta_mm"] = st.delta_mm
     if st.floor_margin_mm is not None:
         kw["floor_margin_mm"] = st.floor_margin_mm
     t = time.perf_counter()
