@@ -32,7 +32,8 @@ def run_case(name: str) -> dict:
     c = resection_case(kind, seed=seed)
     files = [DATA / f"{s}-H1.json" for s in c["case"]["settings"]]
     p = cavityplan.plan_resection(
-        c["surface"], c["target"], files, floor=c.get("floor"), max_shots=max_shots, max_tilt_deg=tilt, floor_margin_mm=0.05
+        c["surface"], c["target"], files, floor=c.get("floor"), max_shots=max_shots, max_tilt_deg=tilt, floor_margin_mm=0.05,
+        floor_margin_rel=0.0,  # the fixed-margin rule the stored plans were made with (resect5 made the relative margin the default)
     )
     d = p.to_dict()["planner"]
     return {
