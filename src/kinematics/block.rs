@@ -103,8 +103,17 @@ pub(crate) fn put(dst: &mut [MaybeUninit<f64>], src: &[f64]) {
 }
 
 /// 0 for a finite x, NaN for an infinite or NaN one (inf * 0 = NaN): summed over outputs,
-/// a branch-free finiteness check that vectorises.
+/// a branch-free finiteness check.
 #[inline(always)]
 pub(crate) fn poison(x: f64) -> f64 {
     x * 0.0
+}
+
+/// 1 for an infinite or NaN x (its exponent bits all set), 0 for a finite one. OR-ed over
+/// outputs, a finiteness check whose loops vectorise: an integer OR may be reordered, while a
+/// sum of [`poison`]s is one chain of dependent floating-point adds (4 cycles a point).
+#[inline(always)]
+pub(crate) fn nonfinite(x: f64) -> u64 {
+    const EXP: u64 = 0x7ff0_0000_0000_0000;
+    ((x.to_bits() & EXP) == EXP) as u64
 }

@@ -1,7 +1,7 @@
 //! The forward kinematics q, d, s and (on request) the Jacobian dq/dX of all points in one
 //! pass, into caller-owned (possibly uninitialised) buffers.
 
-use super::block::{point_jacobian, point_q, poison, put, Block};
+use super::block::{nonfinite, point_jacobian, point_q, poison, put, Block};
 use super::simd::simd_dispatch;
 use super::{check_points, par_fold, use_parallel, Cavity, Config, CHUNK};
 use crate::depth::{DepthNet, BLOCK};
@@ -106,9 +106,14 @@ fn fk_body(
     s: &mut [MaybeUninit<f64>],
     q: &mut [MaybeUninit<f64>],
 ) -> bool {
-    let mut chk = 0.0;
+    let mut bad = 0u64;
     let mut sb = [0.0; BLOCK];
     let mut db = [0.0; BLOCK];
+    let mut d3 = [0.0; 3 * BLOCK];
+    let mut vrep = [0.0; 3 * BLOCK];
+    for r in vrep.as_chunks_mut::<3>().0 {
+        *r = [v.x, v.y, v.z];
+    }
     for (k0, pb) in pts.chunks(BLOCK).enumerate().map(|(n, pb)| (n * BLOCK, pb)) {
         let n = pb.len();
         let (ss, ds) = (&mut sb[..n], &mut db[..n]);
@@ -121,20 +126,26 @@ fn fk_body(
         }
         net.values_into(ss, ds);
         for i in 0..n {
-            chk += poison(ds[i]) + poison(ss[i]);
+            bad |= nonfinite(ds[i]) | nonfinite(ss[i]);
         }
         put(&mut depth[k0..k0 + n], ds);
         put(&mut s[k0..k0 + n], ss);
         if !q.is_empty() {
-            let rows = q[3 * k0..3 * (k0 + n)].as_chunks_mut::<3>().0;
-            for ((row, p), &d) in rows.iter_mut().zip(pb).zip(ds.iter()) {
-                let r = [p[0] + d * v.x, p[1] + d * v.y, p[2] + d * v.z];
-                chk += poison(r[0]) + poison(r[1]) + poison(r[2]);
-                *row = r.map(MaybeUninit::new);
+            // q = p + d v over the flat (3n) rows, so that the loop vectorises: d is spread
+            // to each row's three slots and v repeated (the same operations per value).
+            for (i, &d) in ds.iter().enumerate() {
+                d3[3 * i..3 * i + 3].fill(d);
+            }
+            let (pf, qf) = (pb.as_flattened(), &mut q[3 * k0..3 * (k0 + n)]);
+            let (d3, vp) = (&d3[..3 * n], &vrep[..3 * n]);
+            for k in 0..3 * n {
+                let r = pf[k] + d3[k] * vp[k];
+                bad |= nonfinite(r);
+                qf[k].write(r);
             }
         }
     }
-    chk == 0.0
+    bad == 0
 }
 
 simd_dispatch! {
@@ -173,7 +184,11 @@ pub fn evaluate_into(
     parallel: bool,
     out: Outputs<'_>,
 ) -> Result<()> {
-    check_points("pre_points", points)?;
+    if points.is_empty() {
+        // The rest of the point check runs only when an output is not finite (below): a
+        // non-finite p_k makes s_k non-finite, and s is checked on every path.
+        check_points("pre_points", points)?;
+    }
     let m = points.len();
     check_len("depth", out.depth.len(), &[m])?;
     check_len("s", out.s.len(), &[m])?;
@@ -217,6 +232,8 @@ pub fn evaluate_into(
         run(points, &c, &v, inv_vv, net, out)
     };
     if !finite {
+        // A non-finite input is named as such (row and values), not as a numerical failure.
+        check_points("pre_points", points)?;
         return Err(CoreError::Numerical(
             "result is not finite (s, depth, q or Jacobian): the points are too far from the beam axis for float64 \
              (|p - p_c| above ~1e154 mm) or for the depth model"

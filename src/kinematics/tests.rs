@@ -185,6 +185,35 @@ fn degenerate_direction_is_rejected() {
     assert!(Config::new([f64::NAN, 0.0, 0.0], [0.0, 0.0, -1.0]).is_err());
 }
 
+#[test]
+fn a_non_finite_point_is_named_on_every_path() {
+    // The point check runs only after an output came out non-finite: every non-finite
+    // coordinate, along or across the beam (v on an axis: t does not see p_x), must still be
+    // reported as the input row it is, for FK alone, the Jacobian and both, serial or not.
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let n = net(1, &mut rng);
+    for v in [[0.0, 0.0, -1.0], [0.3, -0.2, -0.9]] {
+        let cfg = Config::new([0.1, 0.0, 0.0], v).unwrap();
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            for j in 0..3 {
+                let mut pts: Vec<[f64; 3]> =
+                    (0..100).map(|k| [0.01 * k as f64, 0.2, 0.0]).collect();
+                pts[77][j] = bad;
+                for (points, jacobian) in
+                    [(true, false), (false, true), (true, true), (false, false)]
+                {
+                    for parallel in [false, true] {
+                        let e = evaluate(&pts, &cfg, &n, parallel, Want { points, jacobian })
+                            .unwrap_err()
+                            .to_string();
+                        assert!(e.contains("pre_points") && e.contains("row 77"), "{e}");
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Fresh output buffers for m points, every slot wanted.
 fn buffers(m: usize) -> [Vec<MaybeUninit<f64>>; 4] {
     [

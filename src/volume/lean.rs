@@ -19,7 +19,10 @@
 //!   evaluations; on it, cos psi = (r^2 + |o - c|^2 - rho^2) / (2 r |o - c|) gives the angle about c.
 //!   The rays tangent to the curve are where psi is stationary along it, and the curve meets the
 //!   ROI circle where r = rmax(phi0 +- psi(r)); both are breaks of the outer integral, which
-//!   is the mapped Gauss-Kronrod driver [`quad::outer_mapped`] (t^2 at the singular ends). On
+//!   is the mapped Gauss-Kronrod driver [`quad::outer_mapped`] (t^2 at the singular ends)
+//!   with the 21-point rule: between its breaks the outer integrand is smooth, so K21/G10's
+//!   higher degree settles a piece that K15/G7's rescaled estimate (~1e5 times the actual
+//!   error here) would bisect: 84 rays instead of 120 on the bench pair at tol 1e-8. On
 //!   a ray, each monotone branch of psi(r) brackets at most one crossing: safeguarded Newton.
 //!
 //! Applies when both fields are radial, one centre lies inside the ROI, the centres are apart,
@@ -29,7 +32,7 @@
 
 use super::field::RadialField;
 use super::polar::circle_circle;
-use super::quad::{self, Budget, Lines, Q, ZERO};
+use super::quad::{self, Budget, Lines, Rule, Q, ZERO};
 use super::{Integrals, Method};
 use std::f64::consts::PI;
 
@@ -831,8 +834,15 @@ pub(super) fn lean(
         prev_roots: Vec::new(),
         rb: Vec::new(),
     };
-    let (res, lines) =
-        quad::outer_mapped(&mut lean, &merged, 0.0, 0.7 * tol * scale, 1e-13, budget);
+    let (res, lines) = quad::outer_mapped(
+        &mut lean,
+        &merged,
+        0.0,
+        0.7 * tol * scale,
+        1e-13,
+        Rule::K21,
+        budget,
+    );
     let it = res.value[0];
     let et = res.err[0] + 4.0 * PI * lean.fa.err;
     let (vx, ex, vy) = if x_is_b { (vb, eb, va) } else { (va, ea, vb) };

@@ -636,6 +636,7 @@ pub(super) fn polar(
             tol / n,
             0.45 * tol * scale / n, // scale <= V_pred + V_truth <= 2 max: the sum stays below tol max
             1e-13,
+            quad::Rule::K15,
             budget,
         );
         for i in 0..5 {

@@ -82,13 +82,58 @@ const WG3: [f64; 2] = [
     0.888_888_888_888_888_888_888_888_888_888_889,
 ];
 
-/// A Gauss-Kronrod pair: K15/G7 (default) or K7/G3 (for the many short pieces between
-/// the lines of a grid, where the fields are nearly polynomial).
+#[allow(clippy::excessive_precision)]
+/// Kronrod nodes of the 21-point rule (positive half, descending; QUADPACK qk21 digits).
+const XGK21: [f64; 11] = [
+    0.995_657_163_025_808_080_735_527_280_689_003,
+    0.973_906_528_517_171_720_077_964_012_084_452,
+    0.930_157_491_355_708_226_001_207_180_059_508,
+    0.865_063_366_688_984_510_732_096_688_423_493,
+    0.780_817_726_586_416_897_063_717_578_345_042,
+    0.679_409_568_299_024_406_234_327_365_114_874,
+    0.562_757_134_668_604_683_339_000_099_272_694,
+    0.433_395_394_129_247_190_799_265_943_165_784,
+    0.294_392_862_701_460_198_131_126_603_103_866,
+    0.148_874_338_981_631_210_884_826_001_129_720,
+    0.0,
+];
+#[allow(clippy::excessive_precision)]
+/// Kronrod weights matching [`XGK21`].
+const WGK21: [f64; 11] = [
+    0.011_694_638_867_371_874_278_064_396_062_192,
+    0.032_558_162_307_964_727_478_818_972_459_390,
+    0.054_755_896_574_351_996_031_381_300_244_580,
+    0.075_039_674_810_919_952_767_043_140_916_190,
+    0.093_125_454_583_697_605_535_065_465_083_366,
+    0.109_387_158_802_297_641_899_210_590_325_805,
+    0.123_491_976_262_065_851_077_958_109_831_074,
+    0.134_709_217_311_473_325_928_054_001_771_707,
+    0.142_775_938_577_060_080_797_094_273_138_717,
+    0.147_739_104_901_338_491_374_841_515_972_068,
+    0.149_445_554_002_916_905_664_936_468_389_821,
+];
+#[allow(clippy::excessive_precision)]
+/// Gauss 10-point weights of the Kronrod nodes XGK21[1], XGK21[3], ..., XGK21[9].
+const WG10: [f64; 5] = [
+    0.066_671_344_308_688_137_593_568_809_893_332,
+    0.149_451_349_150_580_593_145_776_339_657_697,
+    0.219_086_362_515_982_043_995_534_934_228_163,
+    0.269_266_719_309_996_355_091_226_921_569_469,
+    0.295_524_224_714_752_870_173_892_994_651_338,
+];
+
+/// A Gauss-Kronrod pair: K15/G7 (default), K7/G3 (for the many short pieces between
+/// the lines of a grid, where the fields are nearly polynomial) or K21/G10 (for an outer
+/// integrand that is smooth piece by piece, where the higher degree saves bisections).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rule {
     K15,
     K7,
+    K21,
 }
+
+/// The most nodes of a [`Rule`].
+pub const MAX_NODES: usize = 21;
 
 const fn build15() -> [(f64, f64, f64); 15] {
     let mut r = [(0.0, 0.0, 0.0); 15];
@@ -114,7 +159,20 @@ const fn build7() -> [(f64, f64, f64); 7] {
     r
 }
 
+const fn build21() -> [(f64, f64, f64); 21] {
+    let mut r = [(0.0, 0.0, 0.0); 21];
+    let mut i = 0;
+    while i < 11 {
+        let wg = if i % 2 == 1 { WG10[i / 2] } else { 0.0 };
+        r[i] = (-XGK21[i], WGK21[i], wg);
+        r[20 - i] = (XGK21[i], WGK21[i], wg);
+        i += 1;
+    }
+    r
+}
+
 const R15: [(f64, f64, f64); 15] = build15();
+const R21: [(f64, f64, f64); 21] = build21();
 const R7: [(f64, f64, f64); 7] = build7();
 
 impl Rule {
@@ -123,6 +181,7 @@ impl Rule {
         match self {
             Rule::K15 => &R15,
             Rule::K7 => &R7,
+            Rule::K21 => &R21,
         }
     }
     /// K15 for a few long pieces, K7 when the structure already cuts the range finely.
@@ -980,9 +1039,10 @@ pub fn outer_mapped<L: Lines>(
     tol_rel: f64,
     eps_abs: f64,
     min_len: f64,
+    rule: Rule,
     budget: &mut Budget,
 ) -> (LineResult, usize) {
-    let r = &R15;
+    let r = rule.nodes();
     let span = breaks.last().map_or(0.0, |b| b.0) - breaks.first().map_or(0.0, |b| b.0);
     let min_topo = 1e-9 * span;
     let mut calls = 0usize;
@@ -1013,9 +1073,9 @@ pub fn outer_mapped<L: Lines>(
         let mut k = ZERO;
         let mut gs = ZERO;
         let mut inner = ZERO;
-        let mut sig = [0usize; 15];
-        let mut xs = [0.0f64; 15];
-        let mut fv = [ZERO; 15];
+        let mut sig = [0usize; MAX_NODES];
+        let mut xs = [0.0f64; MAX_NODES];
+        let mut fv = [ZERO; MAX_NODES];
         for i in 0..r.len() {
             let (x, dx) = base.x(mid + hl * r[i].0);
             let Some((v, e, s)) = g.line(x, budget) else {
@@ -1196,7 +1256,7 @@ mod tests {
 
     #[test]
     fn rules_are_exact_on_polynomials() {
-        for (rule, kdeg, gdeg) in [(Rule::K15, 22, 13), (Rule::K7, 11, 5)] {
+        for (rule, kdeg, gdeg) in [(Rule::K15, 22, 13), (Rule::K7, 11, 5), (Rule::K21, 31, 19)] {
             check_rule(rule.nodes(), kdeg, gdeg);
         }
     }
