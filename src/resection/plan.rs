@@ -426,6 +426,11 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         c
     }
 
+    /// A composition no longer needed: its buffers go back to the pass cache (pure speed).
+    fn recycle(&mut self, c: Composition) {
+        self.passes.recycle(c);
+    }
+
     /// The floor guard's flat composition (vertical shots, slope term left out) at the floor
     /// nodes only: for vertical shots s is the distance of a node's column from the axis, so
     /// z - sum_k f_k(s_k) there is what `compose` with the flat depths gives at those nodes
@@ -892,6 +897,8 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     }
                     if !last {
                         next = Some(cc);
+                    } else {
+                        self.recycle(cc);
                     }
                 } else if !ev.feasible
                     && !moved
@@ -900,10 +907,13 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     && self.floor_gaps(&comp, &jg, &cc, &floor_nodes, &slack, &dth, &mut tight)
                 {
                     corrections += 1;
+                    self.recycle(cc);
                 } else {
                     tr *= 0.25;
+                    self.recycle(cc);
                 }
             }
+            self.recycle(comp);
         }
         Ok((shots, cost, false))
     }
@@ -1194,6 +1204,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 if fin.is_none() {
                     let c = self.compose(&shots, Params::None, false)?;
                     fin = Some(c.points.iter().map(|p| p[2]).collect());
+                    self.recycle(c);
                 }
                 if let Some(zf) = &fin {
                     if self.removal_increase(zf, &shots[k]) > 2.0 * min_gain {
@@ -1214,6 +1225,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             } else {
                 k += 1;
             }
+            self.recycle(c);
         }
         Ok((shots, cost, removed))
     }
@@ -1443,6 +1455,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
             if rem > 0 && cx.nit < settings.max_iter {
                 let comp = cx.compose(&shots, Params::None, false)?;
                 cur = height_map(&g, &comp);
+                cx.recycle(comp);
                 continue;
             }
             // Look-ahead: a shot that does not pay on the current surface may pay once the
@@ -1482,6 +1495,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
                     looked = true;
                     let comp = cx.compose(&shots, Params::None, false)?;
                     cur = height_map(&g, &comp);
+                    cx.recycle(comp);
                     continue;
                 }
             }
@@ -1509,6 +1523,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         trial.push(shot);
         let comp = cx.compose(&trial, Params::None, false)?;
         let ev = cx.evaluate(&comp);
+        cx.recycle(comp);
         if !ev.feasible || ev.cost >= cost {
             // The flat-surface score was optimistic (slope, overlap with a tilted cut): stop
             // inserting and polish.
@@ -1538,6 +1553,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         cost = c3;
         let comp = cx.compose(&shots, Params::None, false)?;
         cur = height_map(&g, &comp);
+        cx.recycle(comp);
         if rem > 0 && insertions > 4 * settings.max_shots {
             status = Status::MaxIterations;
             break;

@@ -325,10 +325,14 @@ pub struct Patch {
 }
 
 impl Patch {
-    fn new(b: IBox) -> Self {
+    /// Zero on `b`, in a buffer taken from `pool` when it has one (the same values).
+    fn new(b: IBox, pool: &mut Vec<Vec<[f64; 3]>>) -> Self {
+        let mut v = pool.pop().unwrap_or_default();
+        v.clear();
+        v.resize(b.count(), [0.0; 3]);
         Patch {
             b,
-            v: vec![[0.0; 3]; b.count()],
+            v,
             lateral: false,
         }
     }
@@ -340,12 +344,12 @@ impl Patch {
             [0.0; 3]
         }
     }
-    fn grow(&mut self, nb: IBox) {
+    fn grow(&mut self, nb: IBox, pool: &mut Vec<Vec<[f64; 3]>>) {
         let nb = nb.union(&self.b);
         if nb == self.b {
             return;
         }
-        let mut out = Patch::new(nb);
+        let mut out = Patch::new(nb, pool);
         out.lateral = self.lateral;
         for i in self.b.i0..self.b.i1 {
             for j in self.b.j0..self.b.j1 {
@@ -353,7 +357,8 @@ impl Patch {
                     self.v[(i - self.b.i0) * self.b.width() + (j - self.b.j0)];
             }
         }
-        *self = out;
+        let old = std::mem::replace(self, out);
+        pool.push(old.v);
     }
 }
 
@@ -399,6 +404,9 @@ pub struct Composition {
     /// Where each shot's beam axis met the surface it acted on (with `hits`; None when it
     /// missed the surface or hits were not asked for).
     pub hits: Vec<Option<[f64; 3]>>,
+    /// The [`PassCache`] generation (its surface and models) this composition was made for;
+    /// 0 without a cache. [`PassCache::recycle`] takes the points back only from its own.
+    origin: u64,
 }
 
 fn sub(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
@@ -638,7 +646,18 @@ pub struct PassCache {
     /// heights), for the key's surface: every composition starts from a copy.
     base: Vec<[f64; 3]>,
     base_zrange: (f64, f64),
+    /// Counts the surfaces (keys) the cache was filled for: the generation of its compositions.
+    generation: u64,
+    /// Points of a recycled composition of this generation and the boxes its shots moved
+    /// (every other node still holds the starting point): the next composition starts from
+    /// them, restored on those boxes only, instead of a fresh copy of the whole grid.
+    spare: Option<(Vec<[f64; 3]>, Vec<IBox>)>,
+    /// Buffers of recycled tangent patches, for the next compositions' patches.
+    patch_pool: Vec<Vec<[f64; 3]>>,
 }
+
+/// Most patch buffers a [`PassCache`] keeps for reuse.
+const PATCH_POOL: usize = 64;
 
 /// Rows per task of the parallel first pass.
 const PARALLEL_ROWS: usize = 8;
@@ -654,6 +673,9 @@ impl Default for PassCache {
             parallel_min_nodes: 4096,
             base: Vec::new(),
             base_zrange: (f64::INFINITY, f64::NEG_INFINITY),
+            generation: 0,
+            spare: None,
+            patch_pool: Vec::new(),
         }
     }
 }
@@ -661,6 +683,25 @@ impl Default for PassCache {
 impl PassCache {
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Hands a composition that is no longer needed back to the cache, whose buffers the next
+    /// compositions reuse (pure speed: no fresh zeroed allocation per trial; the same values).
+    /// Its points are kept only when it was composed through this cache for its current
+    /// surface and models, unchanged since (the cache restores the nodes its shots moved).
+    pub fn recycle(&mut self, c: Composition) {
+        for t in c.tangents {
+            if self.patch_pool.len() < PATCH_POOL {
+                self.patch_pool.push(t.v);
+            }
+        }
+        if c.origin != 0
+            && c.origin == self.generation
+            && !self.base.is_empty()
+            && c.points.len() == self.base.len()
+        {
+            self.spare = Some((c.points, c.reach_boxes));
+        }
     }
 }
 
@@ -738,6 +779,8 @@ pub fn compose_cached<M: SurfaceDepth>(
                 pc.shots.clear();
                 pc.passes.clear();
                 pc.base.clear();
+                pc.spare = None;
+                pc.generation += 1;
             }
             let n = pc
                 .shots
@@ -760,9 +803,23 @@ pub fn compose_cached<M: SurfaceDepth>(
     // The starting points and their z range: the cache's copy when it has one for this surface
     // (the same values, computed once per surface instead of once per composition).
     let base = cache
-        .as_deref()
+        .as_deref_mut()
         .filter(|pc| !pc.base.is_empty())
-        .map(|pc| (pc.base.clone(), pc.base_zrange));
+        .map(|pc| {
+            let pts = match pc.spare.take() {
+                Some((mut p, boxes)) => {
+                    for b in boxes.iter().filter(|b| !b.is_empty()) {
+                        for i in b.i0..b.i1 {
+                            let r = i * nx;
+                            p[r + b.j0..r + b.j1].copy_from_slice(&pc.base[r + b.j0..r + b.j1]);
+                        }
+                    }
+                    p
+                }
+                None => pc.base.clone(),
+            };
+            (pts, pc.base_zrange)
+        });
     let (mut pts, (mut zmin, zmax)) = match base {
         Some(b) => b,
         None => {
@@ -789,6 +846,10 @@ pub fn compose_cached<M: SurfaceDepth>(
         }
     };
     let per = params.per_shot();
+    let mut pool = cache
+        .as_deref_mut()
+        .map(|pc| std::mem::take(&mut pc.patch_pool))
+        .unwrap_or_default();
     let mut tangents: Vec<Patch> = Vec::with_capacity(per * shots.len());
     let mut owner: Vec<usize> = Vec::new(); // shot of each tangent
     let mut boxes = Vec::with_capacity(shots.len());
@@ -998,7 +1059,7 @@ pub fn compose_cached<M: SurfaceDepth>(
         // Tangents of this shot's own parameters start at zero on its reach box.
         if per > 0 {
             for _ in 0..per {
-                tangents.push(Patch::new(bx));
+                tangents.push(Patch::new(bx, &mut pool));
                 owner.push(k);
             }
         }
@@ -1027,7 +1088,7 @@ pub fn compose_cached<M: SurfaceDepth>(
                 if any_slope {
                     // The normal spreads a tangent by one node (plus the averaging window).
                     let grown = patch.b.dilate(1 + kx.max(ky), grid).intersect(&bx);
-                    patch.grow(grown);
+                    patch.grow(grown, &mut pool);
                 }
                 let (dcp, dvp) = if own {
                     pd[t % per]
@@ -1197,6 +1258,13 @@ pub fn compose_cached<M: SurfaceDepth>(
             }
         }
     }
+    let origin = match cache {
+        Some(pc) => {
+            pc.patch_pool = pool;
+            pc.generation
+        }
+        None => 0,
+    };
     Ok(Composition {
         points: pts,
         tangents,
@@ -1204,6 +1272,7 @@ pub fn compose_cached<M: SurfaceDepth>(
         moved_sideways: sideways,
         max_sideways: side,
         hits: hit_list,
+        origin,
     })
 }
 

@@ -525,6 +525,14 @@ fn check_cache_sequence<M: SurfaceDepth>(
         let a = compose(g, z, s, nets, &r, p, true).unwrap();
         let b = compose_cached(g, z, s, nets, &r, p, true, Some(&mut cache)).unwrap();
         assert_same_composition(&a, &b, &format!("tilted {tilted}, step {q}, {p:?}"));
+        // Recycled buffers (the points of the cache's own composition, restored on the boxes
+        // its shots moved; tangent buffers; a foreign composition's points are not taken):
+        // the next compositions still give the bits of a fresh one.
+        if q % 2 == 0 {
+            cache.recycle(b);
+        } else if q % 3 == 0 {
+            cache.recycle(a);
+        }
     }
     cache.reused
 }
