@@ -272,6 +272,9 @@ struct Ctx<'a, M: SurfaceDepth> {
     /// and f there): a composition whose shots begin with the same shots (bit for bit) takes
     /// them as they are (pure speed: the same values in the same order).
     guard_shots: Vec<(Shot, Vec<usize>, Vec<f64>)>,
+    /// Grid-sized buffers of a Gauss-Newton iteration (residuals, weights, slack, marks),
+    /// reused by the next one.
+    scratch: (Vec<f64>, Vec<f64>, Vec<f64>, Vec<bool>),
     /// w(e) rho(e) of every node on the unmoved surface (e = z - t; 0 where z or t is unknown):
     /// `evaluate` takes it at a node whose point has not moved (the same bits as computing it).
     base_terms: Vec<f64>,
@@ -755,10 +758,16 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 jr.push(vr);
                 jg.push(vg);
             }
-            // Residuals and IRLS weights per node.
-            let mut e = vec![f64::NAN; self.g.len()];
-            let mut w = vec![0.0; self.g.len()];
-            let mut slack = vec![f64::INFINITY; self.g.len()];
+            // Residuals and IRLS weights per node (in the last iteration's buffers).
+            let (mut e, mut w, mut slack, mut mark) = std::mem::take(&mut self.scratch);
+            let ng = self.g.len();
+            let fill = |v: &mut Vec<f64>, x: f64| {
+                v.clear();
+                v.resize(ng, x);
+            };
+            fill(&mut e, f64::NAN);
+            fill(&mut w, 0.0);
+            fill(&mut slack, f64::INFINITY);
             for (idx, p) in comp.points.iter().enumerate() {
                 if !p[2].is_finite() || !self.t[idx].is_finite() {
                     continue;
@@ -826,7 +835,8 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             // Floor rows: nodes within the shots' reach whose slack is small.
             let mut floor_nodes: Vec<usize> = Vec::new();
             if self.has_floor {
-                let mut mark = vec![false; self.g.len()];
+                mark.clear();
+                mark.resize(ng, false);
                 for t in &comp.tangents {
                     let b = t.b;
                     for i in b.i0..b.i1 {
@@ -914,6 +924,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 }
             }
             self.recycle(comp);
+            self.scratch = (e, w, slack, mark);
         }
         Ok((shots, cost, false))
     }
@@ -1393,6 +1404,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         floor_nodes: Vec::new(),
         floor_box: [0; 4],
         guard_shots: Vec::new(),
+        scratch: Default::default(),
         base_terms: Vec::new(),
         passes: PassCache::new(),
     };
