@@ -12,10 +12,12 @@ For every case of a resection-study folder (the cases ``simulate-resection`` wro
   dropped; one untimed call first writes the cache);
 
 and prints the ratios peer / ours and peer / ours-CLI with the load average before and after.
-The CLI call is also timed with ``RAYON_NUM_THREADS=1`` (our core on one thread, as the peer
-runs; column ``CLI1``). With ``--repeat N`` the whole sequence runs N times, interleaved (case
-by case, round after round), and a summary gives each case's spread (min, median, max) of
-peer / CLI and peer / CLI1 over the rounds.
+``cavityplan resect`` runs our core on one thread (it sets ``RAYON_NUM_THREADS=1`` unless the
+caller set it; the peer is single-threaded too); the CLI call is also timed with our core's
+thread pool on every core (``RAYON_NUM_THREADS`` = the core count; column ``CLIn``). With
+``--repeat N`` the whole sequence runs N times, interleaved (case by case, round after round),
+and a summary gives each case's spread (min, median, max) of peer / CLI and peer / CLIn over
+the rounds.
 
     python benches/bench_resect_cli.py STUDY_DIR [--cases 05-skim 08-vessel] [--repeat 3]
 """
@@ -55,7 +57,8 @@ def main(argv=None) -> int:
     print(f"load average before: {os.getloadavg()}, cores {os.cpu_count()}")
     rows = []
     env = cli_env()
-    env1 = {**env, "RAYON_NUM_THREADS": "1"}
+    env.pop("RAYON_NUM_THREADS", None)  # the command's own default (one thread)
+    env_n = {**env, "RAYON_NUM_THREADS": str(os.cpu_count() or 1)}
     warm = False
     with tempfile.TemporaryDirectory() as tmp:
         for rnd, case in ((r, c) for r in range(max(1, a.repeat)) for c in cases):
@@ -100,29 +103,29 @@ def main(argv=None) -> int:
                 subprocess.run(cmd, capture_output=True, text=True, env=env)
                 warm = True
             t_cli = {}
-            for name, e in (("CLI", env), ("CLI1", env1)):
+            for name, e in (("CLI", env), ("CLIn", env_n)):
                 t = time.perf_counter()
                 r = subprocess.run(cmd, capture_output=True, text=True, env=e)
                 t_cli[name] = time.perf_counter() - t
                 if r.returncode != 0:
                     raise RuntimeError(f"cavityplan resect failed on {case.name}: {r.stderr[-400:]}")
-            rows.append((case.name, t_peer, t_ours, t_cli["CLI"], t_cli["CLI1"]))
+            rows.append((case.name, t_peer, t_ours, t_cli["CLI"], t_cli["CLIn"]))
             ph = " ".join(f"{k} {v:.3f}" for k, v in ours.phase_s.items())
             print(
                 f"[{rnd + 1}] {case.name:13s} peer {t_peer:6.3f} s ({len(peer.shots):2d} shots, dice {peer.predicted_metrics.dice:.3f})  "
                 f"ours {t_ours:6.3f} s ({len(ours.shots):2d} shots, dice {ours.metrics.dice:.3f}; core {ours.time_s:.3f}: {ph})  "
-                f"CLI {t_cli['CLI']:6.3f} s  CLI1 {t_cli['CLI1']:6.3f} s  peer/ours {t_peer / t_ours:5.2f}  "
-                f"peer/CLI {t_peer / t_cli['CLI']:5.2f}  peer/CLI1 {t_peer / t_cli['CLI1']:5.2f}  load {os.getloadavg()[0]:.1f}",
+                f"CLI {t_cli['CLI']:6.3f} s  CLIn {t_cli['CLIn']:6.3f} s  peer/ours {t_peer / t_ours:5.2f}  "
+                f"peer/CLI {t_peer / t_cli['CLI']:5.2f}  peer/CLIn {t_peer / t_cli['CLIn']:5.2f}  load {os.getloadavg()[0]:.1f}",
                 flush=True,
             )
     print(f"load average after: {os.getloadavg()}")
     if rows:
         print(
             f"smallest peer/ours {min(r[1] / r[2] for r in rows):.2f}, smallest peer/CLI {min(r[1] / r[3] for r in rows):.2f}, "
-            f"smallest peer/CLI1 {min(r[1] / r[4] for r in rows):.2f}"
+            f"smallest peer/CLIn {min(r[1] / r[4] for r in rows):.2f}"
         )
     if a.repeat > 1:
-        print("per case over the rounds, min / median / max: CLI s, peer/CLI, CLI1 s, peer/CLI1")
+        print("per case over the rounds, min / median / max: CLI s, peer/CLI, CLIn s, peer/CLIn")
         for c in cases:
             mine = [r for r in rows if r[0] == c.name]
             cols = [[r[3] for r in mine], [r[1] / r[3] for r in mine], [r[4] for r in mine], [r[1] / r[4] for r in mine]]

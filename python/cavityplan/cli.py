@@ -327,6 +327,11 @@ def main(argv: list[str] | None = None) -> int:
         # import (0.1-0.5 s of a CLI call's wall time on a loaded machine). A caller's own
         # setting wins.
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        # Nor does one plan gain from our core's thread pool in a fresh process (its start and
+        # the other core's load cost more than the parallel first pass gives on 2 cores:
+        # benches/bench_resect_cli.py, docs/resection.md): one thread, as the peer runs. The
+        # in-process API keeps the pool; a caller's own RAYON_NUM_THREADS wins.
+        os.environ.setdefault("RAYON_NUM_THREADS", "1")
     args = (_resect_parser() if argv[:1] == ["resect"] else build_parser()).parse_args(argv)
     try:
         return int(args.func(args) or 0)

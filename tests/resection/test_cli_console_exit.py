@@ -3,6 +3,7 @@ nothing (stdout complete through a pipe, the plan file whole and equal to an in-
 plan's), failures exit normally with their message, and glibc keeps freed memory."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -73,3 +74,16 @@ def test_keep_freed_memory_is_set_on_glibc():
     code = "from cavityplan.cli import _keep_freed_memory as k; print(k())"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.stdout.strip() == "True", r.stderr
+
+
+@pytest.mark.parametrize("own", [None, "2"])
+def test_resect_runs_our_core_on_one_thread_unless_the_caller_says(own):
+    code = (
+        "import os\nfrom cavityplan import cli\ntry:\n    cli.main(['resect', '--surface', 'x'])\nexcept SystemExit:\n    pass\n"
+        "print(os.environ.get('RAYON_NUM_THREADS'), os.environ.get('OPENBLAS_NUM_THREADS'))"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("RAYON_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    if own is not None:
+        env["RAYON_NUM_THREADS"] = own
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert r.stdout.split() == [own or "1", "1"], r.stderr
