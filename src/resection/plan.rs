@@ -272,6 +272,9 @@ struct Ctx<'a, M: SurfaceDepth> {
     /// and f there): a composition whose shots begin with the same shots (bit for bit) takes
     /// them as they are (pure speed: the same values in the same order).
     guard_shots: Vec<(Shot, Vec<usize>, Vec<f64>)>,
+    /// Grid-sized buffers of a Gauss-Newton iteration (residuals, weights, slack, marks),
+    /// reused by the next one.
+    scratch: (Vec<f64>, Vec<f64>, Vec<f64>, Vec<bool>),
     /// w(e) rho(e) of every node on the unmoved surface (e = z - t; 0 where z or t is unknown):
     /// `evaluate` takes it at a node whose point has not moved (the same bits as computing it).
     base_terms: Vec<f64>,
@@ -424,6 +427,11 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         }
         self.times.compose += t0.elapsed().as_secs_f64();
         c
+    }
+
+    /// A composition no longer needed: its buffers go back to the pass cache (pure speed).
+    fn recycle(&mut self, c: Composition) {
+        self.passes.recycle(c);
     }
 
     /// The floor guard's flat composition (vertical shots, slope term left out) at the floor
@@ -750,10 +758,16 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 jr.push(vr);
                 jg.push(vg);
             }
-            // Residuals and IRLS weights per node.
-            let mut e = vec![f64::NAN; self.g.len()];
-            let mut w = vec![0.0; self.g.len()];
-            let mut slack = vec![f64::INFINITY; self.g.len()];
+            // Residuals and IRLS weights per node (in the last iteration's buffers).
+            let (mut e, mut w, mut slack, mut mark) = std::mem::take(&mut self.scratch);
+            let ng = self.g.len();
+            let fill = |v: &mut Vec<f64>, x: f64| {
+                v.clear();
+                v.resize(ng, x);
+            };
+            fill(&mut e, f64::NAN);
+            fill(&mut w, 0.0);
+            fill(&mut slack, f64::INFINITY);
             for (idx, p) in comp.points.iter().enumerate() {
                 if !p[2].is_finite() || !self.t[idx].is_finite() {
                     continue;
@@ -821,7 +835,8 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             // Floor rows: nodes within the shots' reach whose slack is small.
             let mut floor_nodes: Vec<usize> = Vec::new();
             if self.has_floor {
-                let mut mark = vec![false; self.g.len()];
+                mark.clear();
+                mark.resize(ng, false);
                 for t in &comp.tangents {
                     let b = t.b;
                     for i in b.i0..b.i1 {
@@ -892,6 +907,8 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     }
                     if !last {
                         next = Some(cc);
+                    } else {
+                        self.recycle(cc);
                     }
                 } else if !ev.feasible
                     && !moved
@@ -900,10 +917,14 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     && self.floor_gaps(&comp, &jg, &cc, &floor_nodes, &slack, &dth, &mut tight)
                 {
                     corrections += 1;
+                    self.recycle(cc);
                 } else {
                     tr *= 0.25;
+                    self.recycle(cc);
                 }
             }
+            self.recycle(comp);
+            self.scratch = (e, w, slack, mark);
         }
         Ok((shots, cost, false))
     }
@@ -1194,6 +1215,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 if fin.is_none() {
                     let c = self.compose(&shots, Params::None, false)?;
                     fin = Some(c.points.iter().map(|p| p[2]).collect());
+                    self.recycle(c);
                 }
                 if let Some(zf) = &fin {
                     if self.removal_increase(zf, &shots[k]) > 2.0 * min_gain {
@@ -1214,6 +1236,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             } else {
                 k += 1;
             }
+            self.recycle(c);
         }
         Ok((shots, cost, removed))
     }
@@ -1381,6 +1404,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         floor_nodes: Vec::new(),
         floor_box: [0; 4],
         guard_shots: Vec::new(),
+        scratch: Default::default(),
         base_terms: Vec::new(),
         passes: PassCache::new(),
     };
@@ -1443,6 +1467,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
             if rem > 0 && cx.nit < settings.max_iter {
                 let comp = cx.compose(&shots, Params::None, false)?;
                 cur = height_map(&g, &comp);
+                cx.recycle(comp);
                 continue;
             }
             // Look-ahead: a shot that does not pay on the current surface may pay once the
@@ -1482,6 +1507,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
                     looked = true;
                     let comp = cx.compose(&shots, Params::None, false)?;
                     cur = height_map(&g, &comp);
+                    cx.recycle(comp);
                     continue;
                 }
             }
@@ -1509,6 +1535,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         trial.push(shot);
         let comp = cx.compose(&trial, Params::None, false)?;
         let ev = cx.evaluate(&comp);
+        cx.recycle(comp);
         if !ev.feasible || ev.cost >= cost {
             // The flat-surface score was optimistic (slope, overlap with a tilted cut): stop
             // inserting and polish.
@@ -1538,6 +1565,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         cost = c3;
         let comp = cx.compose(&shots, Params::None, false)?;
         cur = height_map(&g, &comp);
+        cx.recycle(comp);
         if rem > 0 && insertions > 4 * settings.max_shots {
             status = Status::MaxIterations;
             break;
