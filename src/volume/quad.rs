@@ -135,45 +135,28 @@ pub enum Rule {
 /// The most nodes of a [`Rule`].
 pub const MAX_NODES: usize = 21;
 
-const fn build15() -> [(f64, f64, f64); 15] {
-    let mut r = [(0.0, 0.0, 0.0); 15];
+/// The rule on [-1, 1] in increasing order from the positive half of its Kronrod nodes
+/// (descending, 0 last) and their weights; the Gauss weights `wg` belong to the odd entries.
+const fn build<const N: usize, const H: usize>(
+    x: &[f64; H],
+    wk: &[f64; H],
+    wg: &[f64],
+) -> [(f64, f64, f64); N] {
+    assert!(N == 2 * H - 1 && wg.len() == H / 2);
+    let mut r = [(0.0, 0.0, 0.0); N];
     let mut i = 0;
-    while i < 8 {
-        let wg = if i % 2 == 1 { WG[i / 2] } else { 0.0 };
-        r[i] = (-XGK[i], WGK[i], wg);
-        r[14 - i] = (XGK[i], WGK[i], wg);
+    while i < H {
+        let g = if i % 2 == 1 { wg[i / 2] } else { 0.0 };
+        r[i] = (-x[i], wk[i], g);
+        r[N - 1 - i] = (x[i], wk[i], g);
         i += 1;
     }
     r
 }
 
-const fn build7() -> [(f64, f64, f64); 7] {
-    let mut r = [(0.0, 0.0, 0.0); 7];
-    let mut i = 0;
-    while i < 4 {
-        let wg = if i % 2 == 1 { WG3[i / 2] } else { 0.0 };
-        r[i] = (-XGK7[i], WGK7[i], wg);
-        r[6 - i] = (XGK7[i], WGK7[i], wg);
-        i += 1;
-    }
-    r
-}
-
-const fn build21() -> [(f64, f64, f64); 21] {
-    let mut r = [(0.0, 0.0, 0.0); 21];
-    let mut i = 0;
-    while i < 11 {
-        let wg = if i % 2 == 1 { WG10[i / 2] } else { 0.0 };
-        r[i] = (-XGK21[i], WGK21[i], wg);
-        r[20 - i] = (XGK21[i], WGK21[i], wg);
-        i += 1;
-    }
-    r
-}
-
-const R15: [(f64, f64, f64); 15] = build15();
-const R21: [(f64, f64, f64); 21] = build21();
-const R7: [(f64, f64, f64); 7] = build7();
+const R15: [(f64, f64, f64); 15] = build(&XGK, &WGK, &WG);
+const R21: [(f64, f64, f64); 21] = build(&XGK21, &WGK21, &WG10);
+const R7: [(f64, f64, f64); 7] = build(&XGK7, &WGK7, &WG3);
 
 impl Rule {
     /// Nodes on [-1, 1] in increasing order with (Kronrod, Gauss) weights, 0 off-Gauss.
