@@ -583,6 +583,45 @@ fn angle_about(c: [f64; 2], x: [f64; 2], phi0: f64) -> f64 {
     a
 }
 
+/// Illinois (modified regula falsi) on a sign change of `f` between `a` and `b` (each
+/// (x, f(x))): `f(x)` returns (a value carried along, f(x)). Stops after 40 steps, when a
+/// step moves x by at most `tol.0` or the bracket is at most `tol.1` wide. Returns the last x
+/// and its carried value (`k0`, `a`'s, if no step was taken); `None` when `f` stopped.
+fn illinois<F: FnMut(f64) -> Option<(f64, f64)>>(
+    a: (f64, f64),
+    b: (f64, f64),
+    k0: f64,
+    tol: (f64, f64),
+    mut f: F,
+) -> Option<(f64, f64)> {
+    let ((mut x0, mut f0), (mut x1, mut f1)) = (a, b);
+    let mut kx = k0;
+    let mut xr = f64::INFINITY;
+    for _ in 0..40 {
+        let mut x = x1 - f1 * (x1 - x0) / (f1 - f0);
+        let (l, h) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
+        if !(x > l && x < h) {
+            x = 0.5 * (x0 + x1);
+        }
+        let (k, fx) = f(x)?;
+        kx = k;
+        let moved = (x - xr).abs();
+        xr = x;
+        if fx == 0.0 || moved <= tol.0 || (x1 - x0).abs() <= tol.1 {
+            break;
+        }
+        if (fx < 0.0) != (f1 < 0.0) {
+            x0 = x1;
+            f0 = f1;
+        } else {
+            f0 *= 0.5;
+        }
+        x1 = x;
+        f1 = fx;
+    }
+    Some((xr, kx))
+}
+
 /// The lean polar rule; `None` when it does not apply (see the module docs).
 pub(super) fn lean(
     p: &RadialField,
@@ -697,32 +736,14 @@ pub(super) fn lean(
                 if t0 == 0.0 || (t0 < 0.0) == (t1 < 0.0) {
                     continue;
                 }
-                let (mut x0, mut f0, mut x1, mut f1) = (rs[i], t0, rs[i + 1], t1);
-                let mut kx = kt[i].0;
-                let mut xr = f64::INFINITY;
-                for _ in 0..40 {
-                    let mut x = x1 - f1 * (x1 - x0) / (f1 - f0);
-                    let (l, h) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
-                    if !(x > l && x < h) {
-                        x = 0.5 * (x0 + x1);
-                    }
-                    let (k, fx) = point(x, budget)?;
-                    kx = k;
-                    let moved = (x - xr).abs();
-                    xr = x;
-                    // kappa is stationary here: r to 1e-9 gives kappa to ~1e-18.
-                    if fx == 0.0 || moved <= 1e-9 * roi || (x1 - x0).abs() <= 1e-13 * roi {
-                        break;
-                    }
-                    if (fx < 0.0) != (f1 < 0.0) {
-                        x0 = x1;
-                        f0 = f1;
-                    } else {
-                        f0 *= 0.5;
-                    }
-                    x1 = x;
-                    f1 = fx;
-                }
+                // kappa is stationary here: r to 1e-9 gives kappa to ~1e-18.
+                let (xr, kx) = illinois(
+                    (rs[i], t0),
+                    (rs[i + 1], t1),
+                    kt[i].0,
+                    (1e-9 * roi, 1e-13 * roi),
+                    |x| point(x, budget),
+                )?;
                 ends.push((xr, kx));
                 if kx.abs() < 1.0 {
                     let psi = kx.acos();
@@ -744,32 +765,16 @@ pub(super) fn lean(
                     if h0 == 0.0 || (h0 < 0.0) == (h1 < 0.0) {
                         continue;
                     }
-                    let (mut x0, mut f0, mut x1, mut f1) = (rs[i], h0, rs[i + 1], h1);
-                    let mut kx = kt[i].0;
-                    let mut xr = f64::INFINITY;
-                    for _ in 0..40 {
-                        let mut x = x1 - f1 * (x1 - x0) / (f1 - f0);
-                        let (l, h) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
-                        if !(x > l && x < h) {
-                            x = 0.5 * (x0 + x1);
-                        }
-                        let (k, _) = point(x, budget)?;
-                        kx = k;
-                        let fx = hfun(x, k);
-                        let moved = (x - xr).abs();
-                        xr = x;
-                        if fx == 0.0 || moved <= 1e-12 * roi || (x1 - x0).abs() <= 1e-14 * roi {
-                            break;
-                        }
-                        if (fx < 0.0) != (f1 < 0.0) {
-                            x0 = x1;
-                            f0 = f1;
-                        } else {
-                            f0 *= 0.5;
-                        }
-                        x1 = x;
-                        f1 = fx;
-                    }
+                    let (_, kx) = illinois(
+                        (rs[i], h0),
+                        (rs[i + 1], h1),
+                        kt[i].0,
+                        (1e-12 * roi, 1e-14 * roi),
+                        |x| {
+                            let (k, _) = point(x, budget)?;
+                            Some((k, hfun(x, k)))
+                        },
+                    )?;
                     if kx.abs() <= 1.0 {
                         breaks.push((phi0 + s * kx.acos(), true));
                     }
