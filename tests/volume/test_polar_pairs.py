@@ -188,3 +188,47 @@ def test_work_limit_holds_and_converged_is_honest():
             # Less than the run needs: the limit holds and says so.
             assert m.nodes <= limit and not m.converged, (limit, m)
             assert any("not met" in str(x.message) for x in w)
+
+
+# A known defect of the adaptive polar path (session 7's sweep of random monotone pairs,
+# docs/python-boundary.md "Fifth pass"): on this pair it agrees with the lean rule (and the
+# numpy reference, to 7e-11) at tol 1e-8 ... 1e-11, but at tol 5e-12 and below its overlap is
+# 2.1e-9 off while it still says converged with an estimate of ~1e-13. Strict, so that a fix
+# shows up as an unexpected pass.
+_SLIVER_PAIR = (
+    ([-1.5895869486565477, -0.9482459333166664, -0.592470865938184],
+     [0.5371694434206162, -0.8329641412661464, 0.28780630536596163],
+     [0.8071892101536415, 0.9656114883617359, 1.149502136701807], -0.10539140384633337,
+     [0.0, 1.18608327415676], [0.0, 0.8260934481106219], 0.699555637293808,
+     (-0.006177188848721125, -0.007261983410962318)),
+    ([-1.0058954214794544], [-0.8159767530143516], [0.4242206879461845], 0.17267519431124634,
+     [0.0, 1.4315401624121606], [-0.3, 0.44028759552418895], 0.9722253635804096,
+     (0.04187443053502795, 0.30037328509117767)),
+)
+
+
+def _sliver_fields():
+    out = []
+    for w1, b1, w2, b2, sr, dr, scale, off in _SLIVER_PAIR:
+        out.append(RadialDepth(DepthModel(w1, b1, w2, b2, sr, dr), off, scale=scale))
+    return out
+
+
+def test_sliver_pair_lean_rule_agrees_with_the_reference():
+    p, t = _sliver_fields()
+    ref = _reference(p, t, 1.0)
+    for tol in (1e-8, 1e-12):
+        m = volume_metrics(p, t, tol=tol)
+        assert m.method == "lean_polar" and m.converged
+        # V_truth, overlap, undercut: to 2e-10 of the reference. (The reference's V_pred, and so
+        # its overcut, is 1.8e-9 off here: scipy.quad of the 1-D volume agrees with ours to 1e-15.)
+        assert np.max(np.abs(_vals(m) - ref)[1:4]) / max(ref[:2]) < 2e-10
+
+
+@pytest.mark.xfail(strict=True, reason="adaptive polar path: 2.1e-9 off at tol <= 5e-12 on this pair, converged claimed (known defect)")
+def test_sliver_pair_adaptive_polar_path_at_tight_tolerance():
+    p, t = _sliver_fields()
+    lean = _vals(volume_metrics(p, t, tol=1e-12))
+    m = volume_metrics(p, t, tol=1e-12, method="polar")
+    assert m.converged
+    assert np.max(np.abs(_vals(m) - lean)) <= m.error_estimate + 1e-12
