@@ -203,6 +203,15 @@ def _load_models(models) -> tuple[list, list[dict]]:
     return out, entries
 
 
+def _margin_from_models(models, measure, fallback: float, what: str) -> tuple[float, str]:
+    """MARGIN_RMSE_FACTOR x the largest of ``measure(model)`` over the models that carry it, or
+    ``fallback``; with the sentence the plan reports (``what`` formats the largest value)."""
+    vals = [r for r in (measure(m) for m in models) if r is not None]
+    if not vals:
+        return fallback, "fallback: no model file carries a measured error"
+    return MARGIN_RMSE_FACTOR * max(vals), f"{MARGIN_RMSE_FACTOR:g} x the largest validation RMSE of the models {what.format(max(vals))}"
+
+
 def measured_rmse(model) -> float | None:
     """The model's measured error (mm): sqrt of the best validation MSE its fit recorded
     (``fit_info['val_mse_mm2']``, written by ``fit_depth_model`` / ``reproduce``), or None."""
@@ -389,26 +398,14 @@ def plan_resection(
             raise ValueError(f"floor: {floor_hm.source} has no known value on the surface grid of {surface.source} (all NaN, or no overlap)")
         fz = np.ascontiguousarray(f.z, dtype=np.float64)
     if floor_margin_mm is None:
-        rm = [r for r in (measured_rmse(m) for m in dms) if r is not None]
-        if rm:
-            margin = MARGIN_RMSE_FACTOR * max(rm)
-            source = f"{MARGIN_RMSE_FACTOR:g} x the largest validation RMSE of the models ({max(rm):.4f} mm)"
-        else:
-            margin = FALLBACK_MARGIN_MM
-            source = "fallback: no model file carries a measured error"
+        margin, source = _margin_from_models(dms, measured_rmse, FALLBACK_MARGIN_MM, "({:.4f} mm)")
     else:
         margin = float(floor_margin_mm)
         if not (np.isfinite(margin) and margin >= 0):
             raise ValueError(f"floor_margin_mm: must be finite and >= 0, got {floor_margin_mm!r}")
         source = "set by the caller"
     if floor_margin_rel is None:
-        rr = [r for r in (relative_rmse(m) for m in dms) if r is not None]
-        if rr:
-            rel = MARGIN_RMSE_FACTOR * max(rr)
-            rel_source = f"{MARGIN_RMSE_FACTOR:g} x the largest validation RMSE of the models relative to their depth at the axis ({max(rr):.4f})"
-        else:
-            rel = FLOOR_MARGIN_REL
-            rel_source = "fallback: no model file carries a measured error"
+        rel, rel_source = _margin_from_models(dms, relative_rmse, FLOOR_MARGIN_REL, "relative to their depth at the axis ({:.4f})")
     else:
         rel = floor_margin_rel
         if isinstance(rel, bool) or not isinstance(rel, (int, float, np.integer, np.floating)) or not (np.isfinite(rel) and 0 <= rel <= 10):
