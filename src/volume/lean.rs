@@ -594,30 +594,19 @@ fn illinois<F: FnMut(f64) -> Option<(f64, f64)>>(
     tol: (f64, f64),
     mut f: F,
 ) -> Option<(f64, f64)> {
-    let ((mut x0, mut f0), (mut x1, mut f1)) = (a, b);
+    let (mut a, mut b) = (a, b);
     let mut kx = k0;
     let mut xr = f64::INFINITY;
     for _ in 0..40 {
-        let mut x = x1 - f1 * (x1 - x0) / (f1 - f0);
-        let (l, h) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
-        if !(x > l && x < h) {
-            x = 0.5 * (x0 + x1);
-        }
+        let x = quad::secant_step(a, b, false);
         let (k, fx) = f(x)?;
         kx = k;
         let moved = (x - xr).abs();
         xr = x;
-        if fx == 0.0 || moved <= tol.0 || (x1 - x0).abs() <= tol.1 {
+        if fx == 0.0 || moved <= tol.0 || (b.0 - a.0).abs() <= tol.1 {
             break;
         }
-        if (fx < 0.0) != (f1 < 0.0) {
-            x0 = x1;
-            f0 = f1;
-        } else {
-            f0 *= 0.5;
-        }
-        x1 = x;
-        f1 = fx;
+        quad::illinois_update(&mut a, &mut b, x, fx);
     }
     Some((xr, kx))
 }

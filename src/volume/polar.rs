@@ -407,35 +407,24 @@ fn rim_crossings(
         let t1 = 2.0 * PI * i as f64 / n as f64;
         let g1 = g(t1);
         if g0 != 0.0 && g1 != 0.0 && (g0 < 0.0) != (g1 < 0.0) {
-            let (mut a, mut fa, mut b, mut fb) = (t0, g0, t1, g1);
+            let (mut a, mut b) = ((t0, g0), (t1, g1));
             for it in 0..60 {
-                if (b - a).abs() <= 1e-14 {
+                if (b.0 - a.0).abs() <= 1e-14 {
                     break;
                 }
                 if !budget.take(1) {
                     return out;
                 }
-                let mut x = b - fb * (b - a) / (fb - fa);
-                let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-                if !(x > lo && x < hi) || it % 8 == 7 {
-                    x = 0.5 * (a + b);
-                }
+                let x = quad::secant_step(a, b, it % 8 == 7);
                 let fx = g(x);
                 if fx == 0.0 {
-                    a = x;
-                    b = x;
+                    a.0 = x;
+                    b.0 = x;
                     break;
                 }
-                if (fx < 0.0) != (fb < 0.0) {
-                    a = b;
-                    fa = fb;
-                } else {
-                    fa *= 0.5;
-                }
-                b = x;
-                fb = fx;
+                quad::illinois_update(&mut a, &mut b, x, fx);
             }
-            out.push(pt(0.5 * (a + b)));
+            out.push(pt(0.5 * (a.0 + b.0)));
         }
         t0 = t1;
         g0 = g1;

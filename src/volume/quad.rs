@@ -399,17 +399,13 @@ fn refine<F: FnMut(f64) -> (f64, f64)>(
     xtol: f64,
     budget: &mut Budget,
 ) -> f64 {
-    let ((mut x0, mut f0), (mut x1, mut f1)) = (lo, hi);
+    let (mut a, mut b) = (lo, hi);
     for it in 0..100 {
-        if (x1 - x0).abs() <= xtol {
+        if (b.0 - a.0).abs() <= xtol {
             break;
         }
-        let mut x = x1 - f1 * (x1 - x0) / (f1 - f0);
-        let (lo, hi) = if x0 < x1 { (x0, x1) } else { (x1, x0) };
-        // Fall back to bisection when the secant leaves the bracket or every 8th step.
-        if !(x > lo && x < hi) || it % 8 == 7 {
-            x = 0.5 * (x0 + x1);
-        }
+        // Bisection every 8th step as well as when the secant leaves the bracket.
+        let x = secant_step(a, b, it % 8 == 7);
         if !budget.take(1) {
             break;
         }
@@ -422,20 +418,40 @@ fn refine<F: FnMut(f64) -> (f64, f64)>(
         if fx == 0.0 {
             return x;
         }
-        if (fx < 0.0) != (f1 < 0.0) {
-            x0 = x1;
-            f0 = f1;
-        } else {
-            f0 *= 0.5;
-        }
-        x1 = x;
-        f1 = fx;
+        illinois_update(&mut a, &mut b, x, fx);
     }
-    if f0.abs() < f1.abs() {
-        x0
+    if a.1.abs() < b.1.abs() {
+        a.0
     } else {
-        x1
+        b.0
     }
+}
+
+/// One step of a bracketed secant (regula falsi) search between `a` and `b`, each (x, f(x))
+/// with f of opposite signs: the secant's root, or the midpoint when the root leaves the
+/// bracket (or is NaN) or `bisect` asks for it.
+#[inline]
+pub(super) fn secant_step(a: (f64, f64), b: (f64, f64), bisect: bool) -> f64 {
+    let x = b.0 - b.1 * (b.0 - a.0) / (b.1 - a.1);
+    let (lo, hi) = if a.0 < b.0 { (a.0, b.0) } else { (b.0, a.0) };
+    if !(x > lo && x < hi) || bisect {
+        0.5 * (a.0 + b.0)
+    } else {
+        x
+    }
+}
+
+/// The Illinois update of the bracket (`a`, `b`) with the new point (x, fx), fx != 0: `b`
+/// becomes the new point; `a` becomes the old `b` if the sign changed between them, else
+/// keeps its x with its f halved (so a stale end cannot stall the secant).
+#[inline]
+pub(super) fn illinois_update(a: &mut (f64, f64), b: &mut (f64, f64), x: f64, fx: f64) {
+    if (fx < 0.0) != (b.1 < 0.0) {
+        *a = *b;
+    } else {
+        a.1 *= 0.5;
+    }
+    *b = (x, fx);
 }
 
 enum Eval {
