@@ -429,6 +429,49 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         c
     }
 
+    /// True when the floor guard alone refuses `shots` (its flat lower bound crosses the floor
+    /// plus margin): such a plan is infeasible whatever its composition says (a composition's
+    /// slack is at most the guard's), so callers that need only its feasibility skip composing
+    /// it. Leaves the guard's state as [`Self::compose`] would. False without a guard.
+    fn guard_refuses(&mut self, shots: &[Shot]) -> bool {
+        if !self.guard {
+            return false;
+        }
+        let t0 = Instant::now();
+        self.guard_flat(shots);
+        self.times.compose += t0.elapsed().as_secs_f64();
+        self.guard_slack < -1e-12 // (never NaN: a min from +inf)
+    }
+
+    /// Whether the composition of the vertical `shots` takes one of the floor `rows` below L
+    /// (`floor_gaps`' test), computed at the rows the floor guard sees crossed only (a
+    /// composition is at or above the guard's lower bound, bit for bit: the same f, the same
+    /// subtraction order, and the slope term only lowers a cut) on the nodes they depend on
+    /// ([`PassCache::vertical_heights_at`]). None when that cannot be done (compose instead).
+    /// Call right after [`Self::guard_refuses`] on the same shots.
+    fn rows_crossed(&mut self, shots: &[Shot], rows: &[usize]) -> Option<bool> {
+        let t0 = Instant::now();
+        let cand: Vec<usize> = rows
+            .iter()
+            .copied()
+            .filter(|&idx| self.guard_z[idx] - self.low[idx] < -1e-12)
+            .collect();
+        let hz = self.passes.vertical_heights_at(
+            &self.g,
+            self.z,
+            shots,
+            &self.models,
+            &self.reach,
+            &cand,
+        );
+        self.times.compose += t0.elapsed().as_secs_f64();
+        hz.map(|hz| {
+            hz.iter()
+                .zip(&cand)
+                .any(|(h, &idx)| h - self.low[idx] < -1e-12)
+        })
+    }
+
     /// A composition no longer needed: its buffers go back to the pass cache (pure speed).
     fn recycle(&mut self, c: Composition) {
         self.passes.recycle(c);
@@ -884,6 +927,22 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 // Trials carry tangents unless this is the last iteration: an accepted trial is
                 // linearised next without composing it again.
                 let last = done >= iters || self.nit >= self.s.max_iter;
+                // A trial the floor guard refuses is infeasible: its composition matters only
+                // to the floor-row correction below, which needs a floor row the trial crosses
+                // (its own composition, not the guard's lower bound). When no row can be
+                // crossed the trial is refused as below, without composing it (pure speed:
+                // the same steps, the same plan).
+                if self.guard_refuses(&cand) {
+                    let crossed = if !moved && corrections < FLOOR_CORRECTIONS {
+                        self.rows_crossed(&cand, &floor_nodes)
+                    } else {
+                        Some(false)
+                    };
+                    if crossed == Some(false) {
+                        tr *= 0.25;
+                        continue;
+                    }
+                }
                 let cc = self.compose(
                     &cand,
                     if last { Params::None } else { self.params() },
@@ -1226,6 +1285,11 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             }
             let mut trial = shots.clone();
             trial.remove(k);
+            if self.guard_refuses(&trial) {
+                // Infeasible without its composition: the shot stays.
+                k += 1;
+                continue;
+            }
             let c = self.compose(&trial, Params::None, false)?;
             let ev = self.evaluate(&c);
             if ev.feasible && ev.cost <= cost + min_gain {
@@ -1533,9 +1597,19 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         let (_, shot) = best.ok_or_else(|| CoreError::Numerical("no candidate".into()))?;
         let mut trial = shots.clone();
         trial.push(shot);
-        let comp = cx.compose(&trial, Params::None, false)?;
-        let ev = cx.evaluate(&comp);
-        cx.recycle(comp);
+        // (A trial the floor guard refuses is infeasible: no composition needed.)
+        let ev = if cx.guard_refuses(&trial) {
+            Eval {
+                cost: f64::INFINITY,
+                feasible: false,
+                min_slack: cx.guard_slack,
+            }
+        } else {
+            let comp = cx.compose(&trial, Params::None, false)?;
+            let ev = cx.evaluate(&comp);
+            cx.recycle(comp);
+            ev
+        };
         if !ev.feasible || ev.cost >= cost {
             // The flat-surface score was optimistic (slope, overlap with a tilted cut): stop
             // inserting and polish.

@@ -25,7 +25,7 @@
 //! shot (through s, and through the normal when the model has a slope term), on an index box that
 //! grows only where a later shot can spread it.
 
-use crate::depth::DepthNet;
+use crate::depth::{log_cos_clamped, DepthNet};
 use crate::error::{check_finite, CoreError, Result};
 use rayon::prelude::*;
 
@@ -67,6 +67,14 @@ pub trait SurfaceDepth: Sync {
             *gv = b;
         }
     }
+    /// [`Self::depth_on_surface`] over a batch (`cos`, `d`, `ds`, `dc` as long as `s`): the
+    /// same three values, bit for bit (the composition's first pass relies on it). Models may
+    /// evaluate it vectorised.
+    fn surface_batch(&self, s: &[f64], cos: &[f64], d: &mut [f64], ds: &mut [f64], dc: &mut [f64]) {
+        for q in 0..s.len() {
+            (d[q], ds[q], dc[q]) = self.depth_on_surface(s[q], cos[q]);
+        }
+    }
 }
 
 impl SurfaceDepth for DepthNet {
@@ -87,6 +95,27 @@ impl SurfaceDepth for DepthNet {
     fn flat_batch(&self, s: &[f64], d: &mut [f64], fp: &mut [f64]) {
         // The block-vectorised f, f' (the same operations as `value_and_derivative`).
         self.eval_into(s, d, fp);
+    }
+    fn surface_batch(&self, s: &[f64], cos: &[f64], d: &mut [f64], ds: &mut [f64], dc: &mut [f64]) {
+        // f, f' block-vectorised (the same operations as `value_and_derivative`, so the same
+        // bits), then the slope term of `DepthNet::depth_on_surface` node by node, in its order.
+        self.eval_into(s, d, ds);
+        let l = self.absorption_length();
+        for q in 0..s.len() {
+            let (f, c) = (d[q], cos[q]);
+            if l == 0.0 || c >= 1.0 || f <= 0.0 {
+                dc[q] = 0.0;
+                continue;
+            }
+            let (g, dg) = log_cos_clamped(c);
+            let dd = f + l * g;
+            if dd <= 0.0 {
+                (d[q], ds[q], dc[q]) = (0.0, 0.0, 0.0);
+            } else {
+                d[q] = dd;
+                dc[q] = l * dg;
+            }
+        }
     }
 }
 
@@ -654,6 +683,19 @@ pub struct PassCache {
     spare: Option<(Vec<[f64; 3]>, Vec<IBox>)>,
     /// Buffers of recycled tangent patches, for the next compositions' patches.
     patch_pool: Vec<Vec<[f64; 3]>>,
+    /// cos theta of a vertical beam (direction (0, 0, -1)) at every node of the starting
+    /// surface, as the first pass computes it from the node's [`frame`] (NaN where the height is
+    /// unknown; empty unless a model has a slope term): a node whose frame no earlier shot of
+    /// the composition changed takes it from here (the same bits).
+    base_cos: Vec<f64>,
+    /// Per node, the serial of the last composition in which a shot moved its point: a node
+    /// whose stamp and whose four neighbours' stamps differ from the current serial still has
+    /// the starting surface's frame.
+    stamp: Vec<u32>,
+    serial: u32,
+    /// Scratch points of [`PassCache::vertical_heights_at`] (the starting points outside the
+    /// window it last worked on).
+    window: Vec<[f64; 3]>,
 }
 
 /// Most patch buffers a [`PassCache`] keeps for reuse.
@@ -676,6 +718,10 @@ impl Default for PassCache {
             generation: 0,
             spare: None,
             patch_pool: Vec::new(),
+            base_cos: Vec::new(),
+            stamp: Vec::new(),
+            serial: 0,
+            window: Vec::new(),
         }
     }
 }
@@ -702,6 +748,156 @@ impl PassCache {
         {
             self.spare = Some((c.points, c.reach_boxes));
         }
+    }
+}
+
+impl PassCache {
+    /// The final heights at `nodes` (row-major indices) of the composition of `shots` on the
+    /// surface and models this cache holds, bit for bit the z of [`compose_cached`]'s points
+    /// there, computed on the nodes they depend on only: a shot's cut at a node depends on the
+    /// node's column (vertical beam) and, through the normal, on the points of its four
+    /// neighbours before the shot, so shot k of n is evaluated on the nodes' bounding box
+    /// widened by n - 1 - k (and the points on one more). For what a planner needs of a trial
+    /// at a few nodes (the floor rows) without composing the whole crop. None (compose
+    /// instead) unless every shot is vertical (direction (0, 0, -1)), every model has
+    /// node-scale normals, and the cache holds this surface and these models (a composition
+    /// through it came first).
+    #[allow(clippy::too_many_arguments)]
+    pub fn vertical_heights_at<M: SurfaceDepth>(
+        &mut self,
+        grid: &Grid,
+        z: &[f64],
+        shots: &[Shot],
+        nets: &[&M],
+        reach: &[f64],
+        nodes: &[usize],
+    ) -> Option<Vec<f64>> {
+        let same_key = self.key.as_ref().is_some_and(|k| {
+            k.0 == *grid
+                && k.1 == z.as_ptr() as usize
+                && k.2 == z.len()
+                && k.3.len() == nets.len()
+                && k.3
+                    .iter()
+                    .zip(nets)
+                    .all(|(a, m)| *a == *m as *const M as usize)
+                && k.4.len() == reach.len()
+                && k.4.iter().zip(reach).all(|(a, r)| *a == r.to_bits())
+        });
+        if !same_key || self.base.len() != grid.len() || nodes.iter().any(|&i| i >= grid.len()) {
+            return None;
+        }
+        let vertical = |s: &Shot| {
+            s.direction[0].to_bits() == 0 && s.direction[1].to_bits() == 0 && s.direction[2] == -1.0
+        };
+        if !shots.iter().all(vertical)
+            || nets
+                .iter()
+                .any(|m| m.has_slope() && smoothing_halfwidths(m.normal_scale(), grid) != (0, 0))
+            || shots.iter().any(|s| s.model >= nets.len())
+        {
+            return None;
+        }
+        if nodes.is_empty() {
+            return Some(Vec::new());
+        }
+        let nx = grid.nx;
+        let mut bb = IBox {
+            i0: usize::MAX,
+            i1: 0,
+            j0: usize::MAX,
+            j1: 0,
+        };
+        for &idx in nodes {
+            let (i, j) = (idx / nx, idx % nx);
+            bb = IBox {
+                i0: bb.i0.min(i),
+                i1: bb.i1.max(i + 1),
+                j0: bb.j0.min(j),
+                j1: bb.j1.max(j + 1),
+            };
+        }
+        let n = shots.len();
+        if self.window.len() != grid.len() {
+            self.window = self.base.clone();
+        }
+        let win = bb.dilate(n, grid);
+        let pts = &mut self.window;
+        let (mut bidx, mut bu, mut bdist, mut bve, mut bcos) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut bd, mut bg, mut bc) = (Vec::new(), Vec::new(), Vec::new());
+        for (k, shot) in shots.iter().enumerate() {
+            let net = nets[shot.model];
+            let r = reach[shot.model];
+            if r <= 0.0 {
+                continue;
+            }
+            let (v, c) = (shot.direction, shot.axis_point);
+            // The composition's reach box (for a vertical beam it does not depend on the z
+            // range or on sideways moves), cut to the nodes the result depends on.
+            let bx = reach_box(grid, shot, r, self.base_zrange, 0.0)
+                .intersect(&bb.dilate(n - 1 - k, grid));
+            if bx.is_empty() {
+                continue;
+            }
+            let slope = net.has_slope();
+            let r2 = r * r * (1.0 + 1e-12);
+            bidx.clear();
+            bu.clear();
+            bdist.clear();
+            bve.clear();
+            bcos.clear();
+            for i in bx.i0..bx.i1 {
+                for j in bx.j0..bx.j1 {
+                    let p = pts[i * nx + j];
+                    if !p[2].is_finite() {
+                        continue;
+                    }
+                    let e = sub(&p, &c);
+                    let ve = dot(&v, &e);
+                    let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
+                    let s2 = dot(&u, &u);
+                    if s2 >= r2 {
+                        continue;
+                    }
+                    let s = s2.sqrt();
+                    if s >= r {
+                        continue;
+                    }
+                    if slope {
+                        let (a, b, _, _) = frame(pts, grid, i, j);
+                        let m = cross(&a, &b);
+                        bcos.push(-dot(&v, &m) / dot(&m, &m).sqrt());
+                    }
+                    bidx.push(i * nx + j);
+                    bu.push(u);
+                    bdist.push(s);
+                    bve.push(ve);
+                }
+            }
+            let m = bdist.len();
+            bd.resize(m, 0.0);
+            bg.resize(m, 0.0);
+            if slope {
+                bc.resize(m, 0.0);
+                net.surface_batch(&bdist, &bcos, &mut bd, &mut bg, &mut bc);
+            } else {
+                net.flat_batch(&bdist, &mut bd, &mut bg);
+            }
+            for q in 0..m {
+                let (p, d) = (&mut pts[bidx[q]], bd[q]);
+                p[0] += d * v[0];
+                p[1] += d * v[1];
+                p[2] += d * v[2];
+            }
+        }
+        let out = nodes.iter().map(|&idx| pts[idx][2]).collect();
+        // Back to the starting points on the window.
+        for i in win.i0..win.i1 {
+            let row = i * nx;
+            pts[row + win.j0..row + win.j1].copy_from_slice(&self.base[row + win.j0..row + win.j1]);
+        }
+        Some(out)
     }
 }
 
@@ -779,6 +975,8 @@ pub fn compose_cached<M: SurfaceDepth>(
                 pc.shots.clear();
                 pc.passes.clear();
                 pc.base.clear();
+                pc.base_cos.clear();
+                pc.window.clear();
                 pc.spare = None;
                 pc.generation += 1;
             }
@@ -841,6 +1039,20 @@ pub fn compose_cached<M: SurfaceDepth>(
             if let Some(pc) = cache.as_deref_mut() {
                 pc.base = pts.clone();
                 pc.base_zrange = (zmin, zmax);
+                if nets.iter().any(|m| m.has_slope()) {
+                    // The expression of the first pass with v = (0, 0, -1), so the same bits.
+                    let vv = [0.0, 0.0, -1.0];
+                    pc.base_cos = (0..grid.len())
+                        .map(|idx| {
+                            if !pts[idx][2].is_finite() {
+                                return f64::NAN;
+                            }
+                            let (a, b, _, _) = frame(&pts, grid, idx / nx, idx % nx);
+                            let m = cross(&a, &b);
+                            -dot(&vv, &m) / dot(&m, &m).sqrt()
+                        })
+                        .collect();
+                }
             }
             (pts, (zmin, zmax))
         }
@@ -850,6 +1062,22 @@ pub fn compose_cached<M: SurfaceDepth>(
         .as_deref_mut()
         .map(|pc| std::mem::take(&mut pc.patch_pool))
         .unwrap_or_default();
+    // Which frames are still the starting surface's (with a cache only): the stamps of the
+    // nodes this composition moved, and the starting surface's vertical cos theta.
+    let (base_cos, mut stamp, serial) = match cache.as_deref_mut() {
+        Some(pc) => {
+            let mut st = std::mem::take(&mut pc.stamp);
+            if st.len() != grid.len() || pc.serial == u32::MAX {
+                st.clear();
+                st.resize(grid.len(), 0);
+                pc.serial = 0;
+            }
+            pc.serial += 1;
+            (std::mem::take(&mut pc.base_cos), st, pc.serial)
+        }
+        None => (Vec::new(), Vec::new(), 0),
+    };
+    let track = !stamp.is_empty() && base_cos.len() == grid.len();
     let mut tangents: Vec<Patch> = Vec::with_capacity(per * shots.len());
     let mut owner: Vec<usize> = Vec::new(); // shot of each tangent
     let mut boxes = Vec::with_capacity(shots.len());
@@ -865,11 +1093,13 @@ pub fn compose_cached<M: SurfaceDepth>(
     // Window-mean tangents (a, b) of each entry of `dep` when the slope is averaged.
     let mut frames: Vec<([f64; 3], [f64; 3])> = Vec::new();
     // Scratch of the batched evaluation: node, (I - v v^T)(P - c), s, f(s), f'(s).
-    let mut bidx: Vec<usize> = Vec::new();
+    let mut bidx: Vec<(usize, usize)> = Vec::new();
     let mut bu: Vec<[f64; 3]> = Vec::new();
     let mut bve: Vec<f64> = Vec::new();
     let (mut bdist, mut bd, mut bg): (Vec<f64>, Vec<f64>, Vec<f64>) =
         (Vec::new(), Vec::new(), Vec::new());
+    // ... and, with a slope term, cos theta and dd/dcos.
+    let (mut bcos, mut bc): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     for (k, shot) in shots.iter().enumerate() {
         let net = nets[shot.model];
         let r = reach[shot.model];
@@ -956,7 +1186,7 @@ pub fn compose_cached<M: SurfaceDepth>(
                     if s >= r {
                         continue;
                     }
-                    bidx.push(i * nx + j);
+                    bidx.push((i, j));
                     bu.push(u);
                     bdist.push(s);
                     bve.push(ve);
@@ -966,11 +1196,11 @@ pub fn compose_cached<M: SurfaceDepth>(
             bg.resize(bdist.len(), 0.0);
             net.flat_batch(&bdist, &mut bd, &mut bg);
             for q in 0..bdist.len() {
-                let idx = bidx[q];
+                let (i, j) = bidx[q];
                 dep.push(Reached {
-                    idx,
-                    i: idx / nx,
-                    j: idx % nx,
+                    idx: i * nx + j,
+                    i,
+                    j,
                     d: bd[q],
                     gs: bg[q],
                     gc: 0.0,
@@ -1029,9 +1259,81 @@ pub fn compose_cached<M: SurfaceDepth>(
             }
             any
         };
-        if slope && !cached {
+        let pooled = parallel && bx.count() >= parallel_min && rayon::current_num_threads() > 1;
+        if slope && !cached && sums.is_none() && !pooled {
+            // Node-scale normals on one thread: gather the reached nodes and their cos theta
+            // (the starting surface's where no earlier shot changed the node's frame and the
+            // beam is vertical), then the model over them in one batch: the entries of the
+            // row loop below, bit for bit (`surface_batch` is `depth_on_surface`).
+            let vert = track && v[0].to_bits() == 0 && v[1].to_bits() == 0 && v[2] == -1.0;
+            let st = &stamp;
+            let clean = |i: usize, j: usize| -> bool {
+                let idx = i * nx + j;
+                st[idx] != serial
+                    && (j == 0 || st[idx - 1] != serial)
+                    && (j + 1 >= nx || st[idx + 1] != serial)
+                    && (i == 0 || st[idx - nx] != serial)
+                    && (i + 1 >= ny || st[idx + nx] != serial)
+            };
+            bidx.clear();
+            bu.clear();
+            bdist.clear();
+            bve.clear();
+            bcos.clear();
+            for i in bx.i0..bx.i1 {
+                for j in bx.j0..bx.j1 {
+                    let p = pts[i * nx + j];
+                    if !p[2].is_finite() {
+                        continue;
+                    }
+                    let e = sub(&p, &c);
+                    let ve = dot(&v, &e);
+                    let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
+                    let s2 = dot(&u, &u);
+                    if s2 >= r2 {
+                        continue;
+                    }
+                    let s = s2.sqrt();
+                    if s >= r {
+                        continue;
+                    }
+                    let cos = if vert && clean(i, j) {
+                        base_cos[i * nx + j]
+                    } else {
+                        let (a, b, _, _) = frame(&pts, grid, i, j);
+                        let m = cross(&a, &b);
+                        -dot(&v, &m) / dot(&m, &m).sqrt()
+                    };
+                    bidx.push((i, j));
+                    bu.push(u);
+                    bdist.push(s);
+                    bve.push(ve);
+                    bcos.push(cos);
+                }
+            }
+            let n = bdist.len();
+            bd.resize(n, 0.0);
+            bg.resize(n, 0.0);
+            bc.resize(n, 0.0);
+            net.surface_batch(&bdist, &bcos, &mut bd, &mut bg, &mut bc);
+            for q in 0..n {
+                let (i, j) = bidx[q];
+                any_slope |= bc[q] != 0.0;
+                dep.push(Reached {
+                    idx: i * nx + j,
+                    i,
+                    j,
+                    d: bd[q],
+                    gs: bg[q],
+                    gc: bc[q],
+                    u: bu[q],
+                    s: bdist[q],
+                    ve: bve[q],
+                });
+            }
+        } else if slope && !cached {
             // (One thread: the serial loop, without the chunks' copies; the same entries.)
-            if parallel && bx.count() >= parallel_min && rayon::current_num_threads() > 1 {
+            if pooled {
                 // Rows in fixed chunks on rayon's pool, joined in row order: the same entries
                 // in the same order as the serial loop, whatever the thread count.
                 let rows: Vec<usize> = (bx.i0..bx.i1).collect();
@@ -1220,6 +1522,9 @@ pub fn compose_cached<M: SurfaceDepth>(
         // Move the points.
         let lat = (v[0] * v[0] + v[1] * v[1]).sqrt();
         for &Reached { idx, d, .. } in dep.iter() {
+            if track && d != 0.0 {
+                stamp[idx] = serial;
+            }
             let p = &mut pts[idx];
             p[0] += d * v[0];
             p[1] += d * v[1];
@@ -1261,6 +1566,8 @@ pub fn compose_cached<M: SurfaceDepth>(
     let origin = match cache {
         Some(pc) => {
             pc.patch_pool = pool;
+            pc.base_cos = base_cos;
+            pc.stamp = stamp;
             pc.generation
         }
         None => 0,

@@ -642,3 +642,188 @@ fn a_cache_used_on_another_surface_starts_afresh() {
     let d = compose(&g, &z, &s, &[&m], &r, Params::None, false).unwrap();
     assert_same_composition(&d, &c, "back to the first surface");
 }
+
+/// A depth network with a slope term (the planner's models are of this kind).
+fn slope_net(l: f64) -> DepthNet {
+    DepthNet::new(
+        vec![-2.8, 1.1],
+        vec![-0.2, 0.4],
+        vec![0.89, -0.05],
+        -0.02,
+        [0.01, 0.6],
+        [-0.03, 0.2],
+    )
+    .unwrap()
+    .with_absorption_length(l)
+    .unwrap()
+}
+
+#[test]
+fn surface_batch_is_depth_on_surface_bit_for_bit() {
+    // The batched evaluation of the composition's first pass (f, f' vectorised, then the slope
+    // term) against the per-node `depth_on_surface`, bit for bit: inside and beyond the reach
+    // (f <= 0), cos theta above 1, at 1, on the log, at and below the knee, negative, NaN,
+    // a cut the slope term cancels (d <= 0), over more than one block; and without the term.
+    for l in [0.11, 0.0, 3.0] {
+        let net = slope_net(l);
+        let mut s = Vec::new();
+        let mut c = Vec::new();
+        for k in 0..700 {
+            s.push(-0.05 + k as f64 * 0.0011);
+            c.push(match k % 9 {
+                0 => 1.0,
+                1 => 1.0 + 1e-9,
+                2 => 0.1,
+                3 => 0.05,
+                4 => -0.3,
+                5 => f64::NAN,
+                6 => 0.999_999,
+                _ => 0.2 + 0.8 * ((k as f64 * 0.37).sin().abs()),
+            });
+        }
+        let n = s.len();
+        let (mut d, mut ds, mut dc) = (vec![9.0; n], vec![9.0; n], vec![9.0; n]);
+        SurfaceDepth::surface_batch(&net, &s, &c, &mut d, &mut ds, &mut dc);
+        let mut cancelled = 0;
+        for q in 0..n {
+            let (a, b, e) = SurfaceDepth::depth_on_surface(&net, s[q], c[q]);
+            assert_eq!(
+                [d[q].to_bits(), ds[q].to_bits(), dc[q].to_bits()],
+                [a.to_bits(), b.to_bits(), e.to_bits()],
+                "l {l}, s {}, cos {}",
+                s[q],
+                c[q]
+            );
+            cancelled += usize::from(net.value(s[q]) > 0.0 && a == 0.0);
+        }
+        if l == 3.0 {
+            assert!(
+                cancelled > 10,
+                "the slope term cancels some cuts: {cancelled}"
+            );
+        }
+    }
+}
+
+#[test]
+fn vertical_heights_at_give_the_bits_of_the_composition() {
+    // The heights of a composition at a few nodes, computed on the nodes they depend on, equal
+    // the full composition's there bit for bit: overlapping vertical shots with a slope term
+    // (Bump and a depth network), unknown nodes, nodes in two clusters, at the grid's edge and
+    // under no shot; the cache's own compositions (starting frames reused) agree too.
+    let g = Grid::new(-1.0, -1.0, 0.02, 0.02, 101, 91).unwrap();
+    let mut z = wavy(&g);
+    for idx in [g.nx * 40 + 50, g.nx * 41 + 50, g.nx * 12 + 3] {
+        z[idx] = f64::NAN;
+    }
+    let m0 = Bump {
+        depth: 0.12,
+        radius: 0.35,
+        kappa: 0.6,
+    };
+    let m1 = Bump {
+        depth: 0.08,
+        radius: 0.3,
+        kappa: 0.0,
+    };
+    let (n0, n1) = (slope_net(0.11), slope_net(0.3));
+    let nodes: Vec<usize> = (0..g.len())
+        .filter(|&idx| {
+            let (i, j) = (idx / g.nx, idx % g.nx);
+            (i.abs_diff(40) <= 2 && j.abs_diff(48) <= 3)
+                || (i.abs_diff(55) <= 1 && j.abs_diff(60) <= 1)
+                || (i == 0 && j < 4)
+                || idx % 97 == 0
+        })
+        .collect();
+    fn check<M: SurfaceDepth>(g: &Grid, z: &[f64], nets: &[&M], nodes: &[usize]) {
+        let r: Vec<f64> = nets.iter().map(|m| m.reach()).collect();
+        let mut cache = PassCache::new();
+        for n in [1usize, 2, 5, 7] {
+            let s = shots(n, false, false);
+            let full = compose(g, z, &s, nets, &r, Params::None, false).unwrap();
+            let via =
+                compose_cached(g, z, &s, nets, &r, Params::None, false, Some(&mut cache)).unwrap();
+            assert_same_composition(&full, &via, &format!("{n} shots through the cache"));
+            for _ in 0..2 {
+                // (twice: the scratch window is restored after use)
+                let h = cache
+                    .vertical_heights_at(g, z, &s, nets, &r, nodes)
+                    .expect("vertical shots, node-scale normals, a filled cache");
+                for (q, &idx) in nodes.iter().enumerate() {
+                    assert_eq!(
+                        h[q].to_bits(),
+                        full.points[idx][2].to_bits(),
+                        "{n} shots, node {idx}"
+                    );
+                }
+            }
+            let moved = full
+                .points
+                .iter()
+                .zip(z)
+                .filter(|(p, z)| p[2].to_bits() != z.to_bits())
+                .count();
+            assert!(moved > 100, "the shots cut: {moved}");
+        }
+        let bits = |v: Vec<f64>| v.into_iter().map(f64::to_bits).collect::<Vec<_>>();
+        assert_eq!(
+            bits(
+                cache
+                    .vertical_heights_at(g, z, &[], nets, &r, nodes)
+                    .unwrap()
+            ),
+            bits(nodes.iter().map(|&i| z[i]).collect())
+        );
+        let s = shots(3, false, false);
+        assert!(cache
+            .vertical_heights_at(g, z, &s, nets, &r, &[])
+            .unwrap()
+            .is_empty());
+    }
+    check(&g, &z, &[&m0, &m1], &nodes);
+    check(&g, &z, &[&n0, &n1], &nodes);
+    // Not for what it cannot do: tilted beams, averaged normals, a cache of another surface.
+    let r = [m0.reach(), m1.reach()];
+    let mut cache = PassCache::new();
+    let tilted = shots(3, true, false);
+    compose_cached(
+        &g,
+        &z,
+        &tilted,
+        &[&m0, &m1],
+        &r,
+        Params::None,
+        false,
+        Some(&mut cache),
+    )
+    .unwrap();
+    assert!(cache
+        .vertical_heights_at(&g, &z, &tilted, &[&m0, &m1], &r, &nodes)
+        .is_none());
+    let z2 = z.clone();
+    assert!(cache
+        .vertical_heights_at(&g, &z2, &shots(2, false, false), &[&m0, &m1], &r, &nodes)
+        .is_none());
+    let sm = Smoothed {
+        inner: &m0,
+        sigma: 0.05,
+    };
+    let mut cache = PassCache::new();
+    let s = shots(2, false, false);
+    let rs = [sm.reach(), sm.reach()];
+    compose_cached(
+        &g,
+        &z,
+        &s,
+        &[&sm, &sm],
+        &rs,
+        Params::None,
+        false,
+        Some(&mut cache),
+    )
+    .unwrap();
+    assert!(cache
+        .vertical_heights_at(&g, &z, &s, &[&sm, &sm], &rs, &nodes)
+        .is_none());
+}
