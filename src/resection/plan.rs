@@ -298,6 +298,39 @@ pub struct PhaseTimes {
     pub qp: f64,
 }
 
+/// The floor rows' entries of one Gauss-Newton iteration: for each floor node (in the order of
+/// its list), the (parameter, -J_g) pairs of the tangents whose box holds it and are nonzero
+/// there, in tangent order.
+struct FloorRows {
+    ptr: Vec<usize>,
+    ent: Vec<(usize, f64)>,
+}
+
+impl FloorRows {
+    fn new(g: &Grid, comp: &Composition, jg: &[Vec<f64>], nodes: &[usize]) -> Self {
+        let mut ptr = Vec::with_capacity(nodes.len() + 1);
+        let mut ent = Vec::new();
+        ptr.push(0);
+        for &idx in nodes {
+            let (i, j) = (idx / g.nx, idx % g.nx);
+            for (p, t) in comp.tangents.iter().enumerate() {
+                if t.b.contains(i, j) {
+                    let v = jg[p][(i - t.b.i0) * (t.b.j1 - t.b.j0) + (j - t.b.j0)];
+                    if v != 0.0 {
+                        ent.push((p, -v));
+                    }
+                }
+            }
+            ptr.push(ent.len());
+        }
+        FloorRows { ptr, ent }
+    }
+
+    fn row(&self, q: usize) -> &[(usize, f64)] {
+        &self.ent[self.ptr[q]..self.ptr[q + 1]]
+    }
+}
+
 /// Cost terms of a composition.
 struct Eval {
     cost: f64,
@@ -484,6 +517,16 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
     /// is -inf and the guard checks nothing, so `guard_z` keeps the surface there.
     fn guard_flat(&mut self, shots: &[Shot]) {
         let g = self.g;
+        if self.guard_z.len() == self.z.len()
+            && self.guard_shots.len() == shots.len()
+            && self
+                .guard_shots
+                .iter()
+                .zip(shots)
+                .all(|((a, _, _), b)| same_shot(a, b))
+        {
+            return; // already these shots' (`guard_refuses` and then `compose`)
+        }
         if self.guard_z.len() != self.z.len() {
             self.guard_z = self.z.to_vec();
         }
@@ -590,13 +633,19 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         };
         // Residual and cost term of every node on the current surface (NaN: not counted),
         // computed once for all candidates.
+        // (An unmoved node's term is the table's: the same e, so the same bits.)
         let base: Vec<(f64, f64)> = cur
             .iter()
             .zip(&self.t)
-            .map(|(&zc, &t)| {
+            .zip(self.z.iter().zip(&self.base_terms))
+            .map(|((&zc, &t), (&z0, &bt))| {
                 if zc.is_finite() && t.is_finite() {
                     let e0 = zc - t;
-                    (e0, self.weight(e0) * rho(e0, d))
+                    if zc.to_bits() == z0.to_bits() {
+                        (e0, bt)
+                    } else {
+                        (e0, self.weight(e0) * rho(e0, d))
+                    }
                 } else {
                     (f64::NAN, 0.0)
                 }
@@ -784,7 +833,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             for t in &comp.tangents {
                 let b = t.b;
                 let mut vr = Vec::with_capacity(b.count());
-                let mut vg = Vec::with_capacity(b.count());
+                let mut vg = Vec::with_capacity(if moved { b.count() } else { 0 });
                 for i in b.i0..b.i1 {
                     for j in b.j0..b.j1 {
                         let tv = t.get(i, j);
@@ -794,14 +843,17 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                             vg.push(tv[2] - f.4 * tv[0] - f.5 * tv[1]);
                         } else {
                             vr.push(tv[2]);
-                            vg.push(tv[2]);
                         }
                     }
                 }
                 jr.push(vr);
                 jg.push(vg);
             }
-            // Residuals and IRLS weights per node (in the last iteration's buffers).
+            // Points on their columns: the floor rows' Jacobian is the residuals' (one copy).
+            let jg: &[Vec<f64>] = if moved { &jg } else { &jr };
+            // Residuals and IRLS weights per node (in the last iteration's buffers), at the
+            // nodes of the tangents' boxes: the only ones the normal equations and the floor
+            // rows read (elsewhere the fill values stay).
             let (mut e, mut w, mut slack, mut mark) = std::mem::take(&mut self.scratch);
             let ng = self.g.len();
             let fill = |v: &mut Vec<f64>, x: f64| {
@@ -811,8 +863,16 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             fill(&mut e, f64::NAN);
             fill(&mut w, 0.0);
             fill(&mut slack, f64::INFINITY);
+            mark.clear();
+            mark.resize(ng, false);
+            for t in &comp.tangents {
+                let b = t.b;
+                for i in b.i0..b.i1 {
+                    mark[i * nxg + b.j0..i * nxg + b.j1].fill(true);
+                }
+            }
             for (idx, p) in comp.points.iter().enumerate() {
-                if !p[2].is_finite() || !self.t[idx].is_finite() {
+                if !mark[idx] || !p[2].is_finite() || !self.t[idx].is_finite() {
                     continue;
                 }
                 let (t, l) = if moved {
@@ -878,22 +938,14 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             // Floor rows: nodes within the shots' reach whose slack is small.
             let mut floor_nodes: Vec<usize> = Vec::new();
             if self.has_floor {
-                mark.clear();
-                mark.resize(ng, false);
-                for t in &comp.tangents {
-                    let b = t.b;
-                    for i in b.i0..b.i1 {
-                        for j in b.j0..b.j1 {
-                            mark[i * nxg + j] = true;
-                        }
-                    }
-                }
                 for (idx, m) in mark.iter().enumerate() {
                     if *m && slack[idx].is_finite() {
                         floor_nodes.push(idx);
                     }
                 }
             }
+            // Their rows' Jacobian entries, once for every step of this iteration.
+            let frows = FloorRows::new(&self.g, &comp, jg, &floor_nodes);
             // Accept or shrink the trust region. A trial that crosses the floor where the
             // linearised rows said it would not (the cut deepens faster than linearly as a shot
             // moves closer) tightens those nodes' rows by the gap it showed and is re-solved in
@@ -909,7 +961,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     return Ok((shots, cost, true));
                 }
                 let t_qp = Instant::now();
-                let step = self.step_qp(&h, &gv, &th, tr, &comp, &jg, &floor_nodes, &slack, &tight);
+                let step = self.step_qp(&h, &gv, &th, tr, &frows, &floor_nodes, &slack, &tight);
                 self.times.qp += t_qp.elapsed().as_secs_f64();
                 let step = step?;
                 let Some(dth) = step else {
@@ -973,7 +1025,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     && !moved
                     && !cc.moved_sideways
                     && corrections < FLOOR_CORRECTIONS
-                    && self.floor_gaps(&comp, &jg, &cc, &floor_nodes, &slack, &dth, &mut tight)
+                    && self.floor_gaps(&comp, jg, &cc, &floor_nodes, &slack, &dth, &mut tight)
                 {
                     corrections += 1;
                     self.recycle(cc);
@@ -1047,15 +1099,13 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         gv: &DVector<f64>,
         th: &[f64],
         tr: f64,
-        comp: &Composition,
-        jg: &[Vec<f64>],
+        frows: &FloorRows,
         floor_nodes: &[usize],
         slack: &[f64],
         tight: &[f64],
     ) -> Result<Option<DVector<f64>>> {
         let n = th.len();
         let per = self.params().per_shot();
-        let g = self.g;
         // Rows a d <= b as sparse (col, val) lists.
         let mut rows: Vec<(Vec<(usize, f64)>, f64)> = Vec::new();
         for k in 0..n {
@@ -1082,56 +1132,47 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             }
         }
         let nbase = rows.len();
-        // Floor row of a node: -J_g d <= slack.
-        let floor_row = |idx: usize| -> (Vec<(usize, f64)>, f64) {
-            let (i, j) = (idx / g.nx, idx % g.nx);
-            let mut r = Vec::new();
-            for (p, t) in comp.tangents.iter().enumerate() {
-                if t.b.contains(i, j) {
-                    let v = jg[p][(i - t.b.i0) * (t.b.j1 - t.b.j0) + (j - t.b.j0)];
-                    if v != 0.0 {
-                        r.push((p, -v));
-                    }
-                }
-            }
+        // Floor row of the floor node at position q of `floor_nodes`: -J_g d <= slack.
+        let floor_b = |idx: usize| -> f64 {
             // A tightened row may ask the linear slack to rise (b < 0): the region then has no
             // step that the correction trusts, the QP fails and the caller shrinks the region.
             match tight.get(idx).copied() {
-                Some(t) if t > 0.0 => (r, slack[idx].max(0.0) - t),
-                _ => (r, slack[idx].max(0.0)),
+                Some(t) if t > 0.0 => slack[idx].max(0.0) - t,
+                _ => slack[idx].max(0.0),
             }
         };
         let band = 0.02;
-        let mut active: Vec<usize> = floor_nodes
-            .iter()
-            .copied()
-            .filter(|&i| slack[i] < band || tight.get(i).is_some_and(|t| *t > 0.0))
+        let mut active: Vec<usize> = (0..floor_nodes.len())
+            .filter(|&q| {
+                let i = floor_nodes[q];
+                slack[i] < band || tight.get(i).is_some_and(|t| *t > 0.0)
+            })
             .collect();
-        let mut in_set = vec![false; g.len()];
-        for &i in &active {
-            in_set[i] = true;
+        let mut in_set = vec![false; floor_nodes.len()];
+        for &q in &active {
+            in_set[q] = true;
         }
         for _round in 0..4 {
             let mut all = rows[..nbase].to_vec();
-            for &i in &active {
-                let r = floor_row(i);
-                if !r.0.is_empty() {
-                    all.push(r);
+            for &q in &active {
+                let r = frows.row(q);
+                if !r.is_empty() {
+                    all.push((r.to_vec(), floor_b(floor_nodes[q])));
                 }
             }
             let d = self.solve_qp(h, gv, &all)?;
             let Some(d) = d else { return Ok(None) };
             // Check every floor node's linearisation; add the violated ones.
             let mut added = false;
-            for &i in floor_nodes {
-                if in_set[i] {
+            for (q, &i) in floor_nodes.iter().enumerate() {
+                if in_set[q] {
                     continue;
                 }
-                let (r, b) = floor_row(i);
+                let (r, b) = (frows.row(q), floor_b(i));
                 let lhs: f64 = r.iter().map(|(p, v)| v * d[*p]).sum();
                 if lhs > b {
-                    in_set[i] = true;
-                    active.push(i);
+                    in_set[q] = true;
+                    active.push(q);
                     added = true;
                 }
             }
