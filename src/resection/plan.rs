@@ -396,7 +396,36 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         };
         let mut cost = 0.0;
         let mut min_slack = f64::INFINITY;
+        let columns = !moved && c.points.len() == self.t.len();
+        if columns {
+            // Points on their columns: the loop below without the moved branches, over zipped
+            // slices (the same terms added in the same order, so the same bits).
+            let d = self.s.delta;
+            for ((p, &t), ((&l, &z), &bt)) in c.points.iter().zip(&self.t).zip(
+                self.low
+                    .iter()
+                    .zip(self.z.iter())
+                    .zip(self.base_terms.iter()),
+            ) {
+                let pz = p[2];
+                if !pz.is_finite() || !t.is_finite() {
+                    continue;
+                }
+                cost += if pz.to_bits() == z.to_bits() {
+                    bt
+                } else {
+                    let e = pz - t;
+                    self.weight(e) * rho(e, d)
+                };
+                if l.is_finite() && l > -1e8 {
+                    min_slack = min_slack.min(pz - l);
+                }
+            }
+        }
         for (idx, p) in c.points.iter().enumerate() {
+            if columns {
+                break; // done above
+            }
             if !p[2].is_finite() || !self.t[idx].is_finite() {
                 continue;
             }
@@ -888,41 +917,68 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     slack[idx] = p[2] - l;
                 }
             }
-            // Normal equations by patch pairs over their box intersections.
+            // Normal equations by patch pairs over their box intersections: runs of tangents
+            // with one box (a shot's parameters) visit each intersection once, every sum still
+            // taken over the same nodes in the same order (the same bits as pair by pair).
             let mut h = DMatrix::<f64>::zeros(n, n);
             let mut gv = DVector::<f64>::zeros(n);
-            for pa in 0..n {
-                let ba = comp.tangents[pa].b;
+            let mut runs: Vec<(usize, usize)> = Vec::new();
+            for p in 0..n {
+                match runs.last_mut() {
+                    Some(r) if comp.tangents[r.0].b == comp.tangents[p].b => r.1 = p + 1,
+                    _ => runs.push((p, p + 1)),
+                }
+            }
+            let mut sums: Vec<f64> = Vec::new();
+            for (ra, &(a0, a1)) in runs.iter().enumerate() {
+                let ba = comp.tangents[a0].b;
                 let wa = ba.j1 - ba.j0;
                 for i in ba.i0..ba.i1 {
                     for j in ba.j0..ba.j1 {
                         let idx = i * nxg + j;
                         if w[idx] > 0.0 {
-                            gv[pa] += w[idx] * e[idx] * jr[pa][(i - ba.i0) * wa + (j - ba.j0)];
+                            let we = w[idx] * e[idx];
+                            let q = (i - ba.i0) * wa + (j - ba.j0);
+                            for pa in a0..a1 {
+                                gv[pa] += we * jr[pa][q];
+                            }
                         }
                     }
                 }
-                for pb in pa..n {
-                    let bb = comp.tangents[pb].b;
+                for &(b0, b1) in &runs[ra..] {
+                    let bb = comp.tangents[b0].b;
                     let bi = ba.intersect(&bb);
                     if bi.is_empty() {
                         continue;
                     }
                     let wb = bb.j1 - bb.j0;
-                    let mut sum = 0.0;
+                    let lb = b1 - b0;
+                    sums.clear();
+                    sums.resize((a1 - a0) * lb, 0.0);
                     for i in bi.i0..bi.i1 {
                         for j in bi.j0..bi.j1 {
-                            let idx = i * nxg + j;
-                            let wi = w[idx];
+                            let wi = w[i * nxg + j];
                             if wi > 0.0 {
-                                sum += wi
-                                    * jr[pa][(i - ba.i0) * wa + (j - ba.j0)]
-                                    * jr[pb][(i - bb.i0) * wb + (j - bb.j0)];
+                                let (qa, qb) = (
+                                    (i - ba.i0) * wa + (j - ba.j0),
+                                    (i - bb.i0) * wb + (j - bb.j0),
+                                );
+                                for pa in a0..a1 {
+                                    let x = wi * jr[pa][qa];
+                                    for pb in pa.max(b0)..b1 {
+                                        sums[(pa - a0) * lb + pb - b0] += x * jr[pb][qb];
+                                    }
+                                }
                             }
                         }
                     }
-                    h[(pa, pb)] = sum;
-                    h[(pb, pa)] = sum;
+                    for pa in a0..a1 {
+                        for pb in pa.max(b0)..b1 {
+                            let sum = sums[(pa - a0) * lb + pb - b0];
+                            h[(pa, pb)] = sum;
+                            h[(pb, pa)] = sum;
+                        }
+                    }
                 }
             }
             self.times.normal_equations += t_ne.elapsed().as_secs_f64();

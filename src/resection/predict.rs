@@ -696,6 +696,22 @@ pub struct PassCache {
     /// Scratch points of [`PassCache::vertical_heights_at`] (the starting points outside the
     /// window it last worked on).
     window: Vec<[f64; 3]>,
+    /// Buffers of dropped first passes and the composition's scratch, for the next ones (pure
+    /// speed: no fresh allocation, no first touch of new pages per composition).
+    dep_pool: Vec<Vec<Reached>>,
+    scratch: Scratch,
+}
+
+/// The per-shot scratch buffers of [`compose_cached`].
+#[derive(Debug, Default)]
+struct Scratch {
+    radial: Vec<[f64; 3]>,
+    upd: Vec<[f64; 3]>,
+    bdist: Vec<f64>,
+    bd: Vec<f64>,
+    bg: Vec<f64>,
+    bcos: Vec<f64>,
+    bc: Vec<f64>,
 }
 
 /// Most patch buffers a [`PassCache`] keeps for reuse.
@@ -722,6 +738,8 @@ impl Default for PassCache {
             stamp: Vec::new(),
             serial: 0,
             window: Vec::new(),
+            dep_pool: Vec::new(),
+            scratch: Scratch::default(),
         }
     }
 }
@@ -823,8 +841,7 @@ impl PassCache {
         }
         let win = bb.dilate(n, grid);
         let pts = &mut self.window;
-        let (mut bidx, mut bu, mut bdist, mut bve, mut bcos) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut bidx, mut bdist, mut bcos) = (Vec::new(), Vec::new(), Vec::new());
         let (mut bd, mut bg, mut bc) = (Vec::new(), Vec::new(), Vec::new());
         for (k, shot) in shots.iter().enumerate() {
             let net = nets[shot.model];
@@ -843,9 +860,7 @@ impl PassCache {
             let slope = net.has_slope();
             let r2 = r * r * (1.0 + 1e-12);
             bidx.clear();
-            bu.clear();
             bdist.clear();
-            bve.clear();
             bcos.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
@@ -870,9 +885,7 @@ impl PassCache {
                         bcos.push(-dot(&v, &m) / dot(&m, &m).sqrt());
                     }
                     bidx.push(i * nx + j);
-                    bu.push(u);
                     bdist.push(s);
-                    bve.push(ve);
                 }
             }
             let m = bdist.len();
@@ -988,7 +1001,11 @@ pub fn compose_cached<M: SurfaceDepth>(
                 .count()
                 .min(pc.passes.len());
             pc.shots.truncate(n);
-            pc.passes.truncate(n);
+            for fp in pc.passes.drain(n.min(pc.passes.len())..) {
+                if pc.dep_pool.len() < PATCH_POOL {
+                    pc.dep_pool.push(fp.dep);
+                }
+            }
             pc.reused += n;
             n
         }
@@ -1084,22 +1101,29 @@ pub fn compose_cached<M: SurfaceDepth>(
     let mut side = 0.0f64;
     let mut sideways = false;
     let mut hit_list = Vec::new();
-    // Scratch per shot.
-    let mut dep: Vec<Reached> = Vec::new();
-    // Scratch of the derivative pass: the unit radial direction (I - v v^T)(P - c) / s of each
-    // entry of `dep` (zero where s <= S_EPS), and one tangent's new values.
-    let mut radial: Vec<[f64; 3]> = Vec::new();
-    let mut upd: Vec<[f64; 3]> = Vec::new();
+    // Scratch per shot (the cache's buffers when there is one).
+    let mut dep: Vec<Reached> = cache
+        .as_deref_mut()
+        .and_then(|pc| pc.dep_pool.pop())
+        .unwrap_or_default();
+    let Scratch {
+        // Scratch of the derivative pass: the unit radial direction (I - v v^T)(P - c) / s of
+        // each entry of `dep` (zero where s <= S_EPS), and one tangent's new values.
+        mut radial,
+        mut upd,
+        // Scratch of the batched evaluation: s, f(s), f'(s) ...
+        mut bdist,
+        mut bd,
+        mut bg,
+        // ... and, with a slope term, cos theta and dd/dcos.
+        mut bcos,
+        mut bc,
+    } = cache
+        .as_deref_mut()
+        .map(|pc| std::mem::take(&mut pc.scratch))
+        .unwrap_or_default();
     // Window-mean tangents (a, b) of each entry of `dep` when the slope is averaged.
     let mut frames: Vec<([f64; 3], [f64; 3])> = Vec::new();
-    // Scratch of the batched evaluation: node, (I - v v^T)(P - c), s, f(s), f'(s).
-    let mut bidx: Vec<(usize, usize)> = Vec::new();
-    let mut bu: Vec<[f64; 3]> = Vec::new();
-    let mut bve: Vec<f64> = Vec::new();
-    let (mut bdist, mut bd, mut bg): (Vec<f64>, Vec<f64>, Vec<f64>) =
-        (Vec::new(), Vec::new(), Vec::new());
-    // ... and, with a slope term, cos theta and dd/dcos.
-    let (mut bcos, mut bc): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     for (k, shot) in shots.iter().enumerate() {
         let net = nets[shot.model];
         let r = reach[shot.model];
@@ -1165,10 +1189,7 @@ pub fn compose_cached<M: SurfaceDepth>(
         if !slope && !cached {
             // No slope term: d = f(s) wherever the surface faces; gather the reached nodes,
             // then evaluate the model over them in one vectorised batch.
-            bidx.clear();
-            bu.clear();
             bdist.clear();
-            bve.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
                     let p = pts[i * nx + j];
@@ -1186,28 +1207,26 @@ pub fn compose_cached<M: SurfaceDepth>(
                     if s >= r {
                         continue;
                     }
-                    bidx.push((i, j));
-                    bu.push(u);
+                    // (d and f' filled in after the batch)
+                    dep.push(Reached {
+                        idx: i * nx + j,
+                        i,
+                        j,
+                        d: 0.0,
+                        gs: 0.0,
+                        gc: 0.0,
+                        u,
+                        s,
+                        ve,
+                    });
                     bdist.push(s);
-                    bve.push(ve);
                 }
             }
             bd.resize(bdist.len(), 0.0);
             bg.resize(bdist.len(), 0.0);
             net.flat_batch(&bdist, &mut bd, &mut bg);
-            for q in 0..bdist.len() {
-                let (i, j) = bidx[q];
-                dep.push(Reached {
-                    idx: i * nx + j,
-                    i,
-                    j,
-                    d: bd[q],
-                    gs: bg[q],
-                    gc: 0.0,
-                    u: bu[q],
-                    s: bdist[q],
-                    ve: bve[q],
-                });
+            for (q, rd) in dep.iter_mut().enumerate() {
+                (rd.d, rd.gs) = (bd[q], bg[q]);
             }
         }
         // One row of the reach box (the slope path): its reached nodes and window-mean tangents.
@@ -1275,10 +1294,7 @@ pub fn compose_cached<M: SurfaceDepth>(
                     && (i == 0 || st[idx - nx] != serial)
                     && (i + 1 >= ny || st[idx + nx] != serial)
             };
-            bidx.clear();
-            bu.clear();
             bdist.clear();
-            bve.clear();
             bcos.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
@@ -1304,10 +1320,19 @@ pub fn compose_cached<M: SurfaceDepth>(
                         let m = cross(&a, &b);
                         -dot(&v, &m) / dot(&m, &m).sqrt()
                     };
-                    bidx.push((i, j));
-                    bu.push(u);
+                    // (d and its partials filled in after the batch)
+                    dep.push(Reached {
+                        idx: i * nx + j,
+                        i,
+                        j,
+                        d: 0.0,
+                        gs: 0.0,
+                        gc: 0.0,
+                        u,
+                        s,
+                        ve,
+                    });
                     bdist.push(s);
-                    bve.push(ve);
                     bcos.push(cos);
                 }
             }
@@ -1316,20 +1341,9 @@ pub fn compose_cached<M: SurfaceDepth>(
             bg.resize(n, 0.0);
             bc.resize(n, 0.0);
             net.surface_batch(&bdist, &bcos, &mut bd, &mut bg, &mut bc);
-            for q in 0..n {
-                let (i, j) = bidx[q];
+            for (q, rd) in dep.iter_mut().enumerate() {
                 any_slope |= bc[q] != 0.0;
-                dep.push(Reached {
-                    idx: i * nx + j,
-                    i,
-                    j,
-                    d: bd[q],
-                    gs: bg[q],
-                    gc: bc[q],
-                    u: bu[q],
-                    s: bdist[q],
-                    ve: bve[q],
-                });
+                (rd.d, rd.gs, rd.gc) = (bd[q], bg[q], bc[q]);
             }
         } else if slope && !cached {
             // (One thread: the serial loop, without the chunks' copies; the same entries.)
@@ -1554,8 +1568,9 @@ pub fn compose_cached<M: SurfaceDepth>(
                 std::mem::swap(&mut dep, &mut fp.dep);
                 std::mem::swap(&mut frames, &mut fp.frames);
             } else {
+                let spare = pc.dep_pool.pop().unwrap_or_default();
                 pc.passes.push(FirstPass {
-                    dep: std::mem::take(&mut dep),
+                    dep: std::mem::replace(&mut dep, spare),
                     frames: std::mem::take(&mut frames),
                     any_slope,
                 });
@@ -1568,6 +1583,18 @@ pub fn compose_cached<M: SurfaceDepth>(
             pc.patch_pool = pool;
             pc.base_cos = base_cos;
             pc.stamp = stamp;
+            if pc.dep_pool.len() < PATCH_POOL {
+                pc.dep_pool.push(dep);
+            }
+            pc.scratch = Scratch {
+                radial,
+                upd,
+                bdist,
+                bd,
+                bg,
+                bcos,
+                bc,
+            };
             pc.generation
         }
         None => 0,
