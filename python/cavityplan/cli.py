@@ -320,13 +320,21 @@ def _keep_freed_memory() -> bool:
         return False
 
 
+#: The thread-count variables of the BLAS builds numpy ships with (OpenBLAS, MKL, OpenMP).
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["resect"] and "numpy" not in sys.modules:
-        # A plan does no BLAS work: numpy's OpenBLAS need not start a thread per core at its
-        # import (0.1-0.5 s of a CLI call's wall time on a loaded machine). A caller's own
-        # setting wins.
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        # A plan does no BLAS work: numpy's BLAS need not start a thread per core at its
+        # import (about 0.1 s of CPU per call on 2 cores, more with more cores; 0.1-0.5 s of
+        # wall time on a loaded machine): one thread for OpenBLAS (the PyPI wheels), MKL and
+        # OpenMP builds. A caller who set any of the three chose a thread policy: all three
+        # are then left as they are.
+        if not any(v in os.environ for v in _BLAS_THREADS):
+            for v in _BLAS_THREADS:
+                os.environ[v] = "1"
         # Nor does one plan gain from our core's thread pool in a fresh process (its start and
         # the other core's load cost more than the parallel first pass gives on 2 cores:
         # benches/bench_resect_cli.py, docs/resection.md): one thread, as the peer runs. The

@@ -50,20 +50,32 @@ def test_submodules_and_unknown_names():
         cavityplan.not_a_name  # noqa: B018
 
 
-def test_the_resect_call_starts_numpy_with_one_blas_thread_unless_the_caller_says():
+BLAS_VARS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def _blas_env_after_resect(own: dict, argv=("resect", "--help")):
     code = (
         "import os, sys\n"
         "from cavityplan import cli\n"
-        "try:\n    cli.main(['resect', '--help'])\nexcept SystemExit:\n    pass\n"
+        f"try:\n    cli.main({list(argv)!r})\nexcept SystemExit:\n    pass\n"
         "import numpy\n"
         "tasks = len(os.listdir('/proc/self/task')) if os.path.isdir('/proc/self/task') else 'na'\n"
-        "print(os.environ.get('OPENBLAS_NUM_THREADS'), tasks)\n"
+        f"print(*[os.environ.get(v, '-') for v in {BLAS_VARS!r}], tasks)\n"
     )
-    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    env = {k: v for k, v in __import__("os").environ.items() if k not in BLAS_VARS}
+    env.update(own)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env, timeout=120)
-    value, tasks = out.stdout.split()[-2:]
-    assert value == "1"
+    *values, tasks = out.stdout.split()[-4:]
+    return values, tasks
+
+
+def test_the_resect_call_starts_numpy_with_one_blas_thread_unless_the_caller_says():
+    values, tasks = _blas_env_after_resect({})
+    assert values == ["1", "1", "1"]
     assert tasks in ("1", "na")  # set before numpy's import: no BLAS worker thread
-    env["OPENBLAS_NUM_THREADS"] = "2"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env, timeout=120)
-    assert out.stdout.split()[-2] == "2"
+    # A caller's thread policy (any of the three) is left as it is, the others unset.
+    assert _blas_env_after_resect({"OPENBLAS_NUM_THREADS": "2"})[0] == ["2", "-", "-"]
+    assert _blas_env_after_resect({"OMP_NUM_THREADS": "3"})[0] == ["-", "-", "3"]
+    assert _blas_env_after_resect({"MKL_NUM_THREADS": "2", "OMP_NUM_THREADS": "4"})[0] == ["-", "2", "4"]
+    # Only for resect: another subcommand (or none) sets nothing.
+    assert _blas_env_after_resect({}, argv=("score", "--help"))[0] == ["-", "-", "-"]
