@@ -1449,8 +1449,24 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
     let mut lookaheads = 0;
     // A look-ahead shot that the next removal pass drops again ends the look-ahead (no cycle).
     let (mut looked, mut look_blocked) = (false, false);
+    // The cost after the last removal pass that took shots out. When the next such pass ends
+    // less than min_gain below it, the insertions in between did not pay once refined (each is
+    // accepted on any decrease, a removal takes out what gains less than min_gain): the greedy
+    // insertion would insert and remove the same shots again and again (seen on a closed-loop
+    // replan: 221 insertions, 219 removals, to the iteration limit), so it stops there.
+    let mut pruned_at: Option<f64> = None;
+    let mut cycling = false;
+    let no_progress = |pruned_at: &mut Option<f64>, cost: f64| -> bool {
+        let stalled = pruned_at.is_some_and(|c| cost > c - min_gain);
+        *pruned_at = Some(cost);
+        stalled
+    };
     loop {
-        let best = cx.best_insertion(&cur);
+        let best = if cycling {
+            None
+        } else {
+            cx.best_insertion(&cur)
+        };
         let pays = best.map(|(gain, _)| gain > min_gain).unwrap_or(false);
         if !pays {
             // Polish: a full refinement, then drop what does not pay.
@@ -1464,7 +1480,10 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
                 look_blocked = true;
             }
             looked = false;
-            if rem > 0 && cx.nit < settings.max_iter {
+            if rem > 0 && no_progress(&mut pruned_at, cost) {
+                cycling = true;
+            }
+            if rem > 0 && !cycling && cx.nit < settings.max_iter {
                 let comp = cx.compose(&shots, Params::None, false)?;
                 cur = height_map(&g, &comp);
                 cx.recycle(comp);
@@ -1474,6 +1493,7 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
             // plan is refined around it.
             if settings.lookahead > 0
                 && !look_blocked
+                && !cycling
                 && cx.nit < settings.max_iter
                 && shots.len() < settings.max_shots
             {
@@ -1563,6 +1583,9 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         removals += rem;
         shots = s3;
         cost = c3;
+        if rem > 0 && no_progress(&mut pruned_at, cost) {
+            cycling = true;
+        }
         let comp = cx.compose(&shots, Params::None, false)?;
         cur = height_map(&g, &comp);
         cx.recycle(comp);
@@ -1641,8 +1664,13 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         .collect();
     let message = match status {
         Status::Converged => format!(
-            "converged: {} shot(s); no further shot lowers the cost by more than {min_gain:.3e} mm^3",
-            planned.len()
+            "converged: {} shot(s); no further shot lowers the cost by more than {min_gain:.3e} mm^3{}",
+            planned.len(),
+            if cycling {
+                " (the shots inserted since a removal pass were taken out again: insertion stopped)"
+            } else {
+                ""
+            }
         ),
         Status::NothingToRemove => {
             "nothing can be removed within the constraints: the empty plan".to_string()
