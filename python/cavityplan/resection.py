@@ -170,6 +170,47 @@ def effective_floor(surface_z, floor_z, margin_mm: float, margin_rel: float):
     return out
 
 
+def dilate_floor(bound_z, dx: float, dy: float, radius_mm: float):
+    """The largest of ``bound_z`` within ``radius_mm`` of each node (a grey dilation by a disk;
+    NaN, no floor, counts as -inf): the lateral part of the floor margin.
+
+    A crater that comes out up to ``radius_mm`` wider than predicted puts its wall that much
+    further out, so the surface a plan predicts at a node ends, in the worst case, at a
+    neighbour's node within that distance. Keeping the prediction at every node above the
+    bounds of all its neighbours within ``radius_mm`` covers it (exactly for a wall moved
+    sideways by at most the radius). Where the floor is flat and wide this changes nothing; at
+    the floor's lateral edges (a vessel's side) the no-go region grows by the radius, and under
+    a sloped floor the bound rises by slope x radius.
+    """
+    b = np.asarray(bound_z, dtype=np.float64)
+    r = float(radius_mm)
+    if not (np.isfinite(r) and r >= 0):
+        raise ValueError(f"radius_mm: must be finite and >= 0, got {radius_mm!r}")
+    if r == 0 or b.size == 0:
+        return b.copy()
+    ki, kj = int(np.floor(r / dy + 1e-9)), int(np.floor(r / dx + 1e-9))
+    src = np.where(np.isfinite(b), b, -np.inf)
+    out = src.copy()
+    ny, nx = b.shape
+    for di in range(-ki, ki + 1):
+        for dj in range(-kj, kj + 1):
+            if (di == 0 and dj == 0) or (di * dy) ** 2 + (dj * dx) ** 2 > r * r * (1 + 1e-12):
+                continue
+            # out[i, j] = max(out[i, j], src[i + di, j + dj]) where the neighbour exists
+            o = out[max(0, -di) : ny - max(0, di), max(0, -dj) : nx - max(0, dj)]
+            np.maximum(o, src[max(0, di) : ny - max(0, -di), max(0, dj) : nx - max(0, -dj)], out=o)
+    out[np.isneginf(out)] = np.nan
+    return out
+
+
+def lateral_margin(models, rel: float) -> float:
+    """The lateral part of the floor margin (mm): ``rel`` x the largest reach radius of the
+    models (:func:`reach_radius`): a crater up to ``rel`` wider than predicted, as the relative
+    part allows it to be ``rel`` deeper."""
+    radii = [reach_radius(m) for m in models]
+    return float(rel) * max(radii) if radii else 0.0
+
+
 def _setting_name(path) -> str:
     """Interface 2: ``models/<setting>-H<h>.json`` -> ``<setting>``."""
     import re
@@ -246,9 +287,10 @@ class ResectionPlan:
     status, success, message
         How the run ended (``converged``, ``nothing_to_remove``: success; ``max_shots``,
         ``max_iterations``: a limit stopped it).
-    floor_margin_mm, floor_margin_rel, margin_source
+    floor_margin_mm, floor_margin_rel, floor_margin_lateral_mm, margin_source
         The safety margin kept above the floor (fixed part, mm; relative part, a fraction of
-        the depth cut at a floor node) and where it came from.
+        the depth cut at a floor node; lateral part, mm: the bound of every node within it
+        holds at a node) and where it came from.
     unreachable_mm3
         Target volume below the floor plus margin, left uncut.
     nit, nfev, insertions, removals, reseats, lookaheads, qp_solves, cost, cost_empty, time_s
@@ -276,6 +318,7 @@ class ResectionPlan:
                 "message": self.message,
                 "floor_margin_mm": self.floor_margin_mm,
                 "floor_margin_rel": self.floor_margin_rel,
+                "floor_margin_lateral_mm": self.floor_margin_lateral_mm,
                 "margin_source": self.margin_source,
                 "unreachable_mm3": self.unreachable_mm3,
                 "max_tilt_deg": self.max_tilt_deg,
@@ -316,6 +359,7 @@ def plan_resection(
     max_tilt_deg: float = 0.0,
     floor_margin_mm: float | None = None,
     floor_margin_rel: float | None = None,
+    floor_margin_lateral_mm: float | None = None,
     overcut_weight: float = 1.0,
     delta_mm: float = 0.005,
     min_gain_mm3: float | None = None,
@@ -356,6 +400,12 @@ def plan_resection(
         (:func:`effective_floor`); 0: the fixed margin alone. Default: ``MARGIN_RMSE_FACTOR``
         x the largest measured error of the models relative to their depth at the axis
         (:func:`relative_rmse`), else ``FLOOR_MARGIN_REL``; reported on the result.
+    floor_margin_lateral_mm : float, optional
+        Lateral part of the margin (mm, >= 0): the bound at a node is the highest bound within
+        this distance (:func:`dilate_floor`), so a crater whose wall comes out that much further
+        sideways than predicted still keeps the margin. Default: ``floor_margin_rel`` x the
+        largest reach radius of the models (:func:`lateral_margin`); 0: off. Reported on the
+        result.
     overcut_weight, delta_mm, min_gain_mm3, max_iter, refine_iter, reseat_passes
         Cost weight of overcut, pseudo-Huber scale (mm), the smallest cost decrease for which a
         shot pays (mm^3; default 1e-3 of the empty plan's cost), the Gauss-Newton iteration
@@ -413,10 +463,24 @@ def plan_resection(
         rel_source = "set by the caller"
     rel = float(rel)
     source += f"; plus {rel:.4g} x the depth cut at each floor node ({rel_source})"
+    if floor_margin_lateral_mm is None:
+        lateral = lateral_margin(dms, rel)
+        lat_source = f"{rel:.4g} x the largest reach radius of the models"
+    else:
+        lateral = floor_margin_lateral_mm
+        if isinstance(lateral, bool) or not isinstance(lateral, (int, float, np.integer, np.floating)) or not (np.isfinite(lateral) and lateral >= 0):
+            raise ValueError(f"floor_margin_lateral_mm: must be a finite number >= 0, got {floor_margin_lateral_mm!r}")
+        lateral = float(lateral)
+        lat_source = "set by the caller"
+    if lateral > 0:
+        source += f"; within {lateral:.4f} mm sideways ({lat_source})"
     core_margin = margin
-    if fz is not None and rel > 0:
-        # the per-node bound folds both parts of the margin into the floor the core sees
-        fz = np.ascontiguousarray(effective_floor(surface.z, fz, margin, rel))
+    if fz is not None and (rel > 0 or lateral > 0):
+        # the per-node bound folds every part of the margin into the floor the core sees
+        fz = effective_floor(surface.z, fz, margin, rel)
+        if lateral > 0:
+            fz = dilate_floor(fz, abs(float(surface.x[1] - surface.x[0])), abs(float(surface.y[1] - surface.y[0])), lateral)
+        fz = np.ascontiguousarray(fz)
         core_margin = 0.0
     for name, v in (("max_shots", max_shots), ("max_iter", max_iter), ("refine_iter", refine_iter), ("reseat_passes", reseat_passes), ("lookahead", lookahead)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
@@ -456,6 +520,7 @@ def plan_resection(
         message=r["message"],
         floor_margin_mm=margin,
         floor_margin_rel=rel,
+        floor_margin_lateral_mm=lateral,
         margin_source=source,
         unreachable_mm3=float(r["unreachable_mm3"]),
         max_tilt_deg=float(max_tilt_deg),
@@ -509,13 +574,14 @@ def resect_main(args) -> int:
         max_tilt_deg=args.max_tilt_deg,
         floor_margin_mm=args.floor_margin,
         floor_margin_rel=args.floor_margin_rel,
+        floor_margin_lateral_mm=args.floor_margin_lateral,
     )
     plan.save(out, overwrite=args.overwrite)
     print(f"plan: {len(plan.shots)} shot(s), status {plan.status} ({plan.message})")
     for k, s in enumerate(plan.shots):
         c, v = s["center_mm"], s["incident_vector"]
         print(f"  {k:3d}  model {s['model']} ({plan.models[s['model']]['name']})  center ({c[0]:+.4f}, {c[1]:+.4f}, {c[2]:+.4f}) mm  v ({v[0]:+.4f}, {v[1]:+.4f}, {v[2]:+.4f})")
-    print(f"floor margin {plan.floor_margin_mm:.4f} mm + {plan.floor_margin_rel:.4g} x the cut ({plan.margin_source}); unreachable {plan.unreachable_mm3:.4f} mm^3; plan time {plan.time_s:.3f} s")
+    print(f"floor margin {plan.floor_margin_mm:.4f} mm + {plan.floor_margin_rel:.4g} x the cut, within {plan.floor_margin_lateral_mm:.4f} mm sideways ({plan.margin_source}); unreachable {plan.unreachable_mm3:.4f} mm^3; plan time {plan.time_s:.3f} s")
     print("predicted: " + json.dumps(plan.metrics.to_dict()))
     print(f"wrote {out}")
     return 0
@@ -538,6 +604,7 @@ def add_resect_parser(sub) -> None:
     r.add_argument("--max-tilt-deg", type=number(float, min=0.0, max=60.0, what="a tilt in degrees"), default=0.0, metavar="A", help="largest beam tilt from the vertical, degrees (default 0: vertical)")
     r.add_argument("--floor-margin", type=number(float, min=0.0, what="a margin in mm"), default=None, metavar="MM", help="safety margin above the floor, mm (default: 2 x the models' validation RMSE, else 0.05)")
     r.add_argument("--floor-margin-rel", type=number(float, min=0.0, max=10.0, what="a fraction of the cut"), default=None, metavar="REL", help=f"relative margin: at a floor node also keep this fraction of the depth cut there (default: 2 x the models' validation RMSE relative to their depth at the axis, else {FLOOR_MARGIN_REL:g}; 0: the fixed margin only)")
+    r.add_argument("--floor-margin-lateral", type=number(float, min=0.0, max=10.0, what="a distance in mm"), default=None, metavar="MM", help="lateral margin: the floor bound of every node within MM holds at a node (a crater wall that far further out than predicted keeps the margin; default: the relative margin x the largest reach radius of the models; 0: off)")
     r.add_argument("--out", required=True, metavar="PLAN.json", help="plan file to write")
     r.add_argument("--overwrite", action="store_true", help="replace an existing plan file")
     r.add_argument("--no-progress", action="store_true", help="no progress bars (reconstruction of a scan folder)")

@@ -35,8 +35,9 @@ def _problem():
 def test_a_replan_that_cycled_stops_inserting_with_the_same_plan():
     (surface, target, floor), models, meta = _problem()
     r = cavityplan.plan_resection(
-        surface, target, models, floor=floor, floor_margin_mm=meta["floor_margin_mm"], max_shots=meta["max_shots"]
-    )
+        surface, target, models, floor=floor, floor_margin_mm=meta["floor_margin_mm"], max_shots=meta["max_shots"],
+        floor_margin_lateral_mm=0.0,  # the margin rule the replan was made with (no lateral part yet)
+    )  # fmt: skip
     assert r.success and r.status == "converged"
     # 221 insertions, 219 removals and nit = 400 (the limit) before the guard.
     assert r.insertions <= 10 and r.removals <= 5 and r.nit < 50, (r.insertions, r.removals, r.nit)

@@ -164,7 +164,8 @@ def test_relative_floor_margin_keeps_a_deeper_cut_above_the_floor():
     floor = s0.with_z(np.where(X < 0, 0.1 - 0.12, np.nan))
     m, rel = 0.01, 0.25
     has = np.isfinite(floor.z)
-    p = plan_resection(s0, target, models, floor=floor, floor_margin_mm=m, floor_margin_rel=rel)
+    # the relative rule alone (the lateral part, tests/resection/test_floor_lateral.py, off)
+    p = plan_resection(s0, target, models, floor=floor, floor_margin_mm=m, floor_margin_rel=rel, floor_margin_lateral_mm=0.0)
     assert len(p.shots) > 0 and p.success, p.message
     cut = s0.z - p.predicted.z
     assert np.min(p.predicted.z[has] - floor.z[has] - m - rel * cut[has]) >= -1e-12

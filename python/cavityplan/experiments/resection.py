@@ -81,6 +81,8 @@ class StudySettings:
         ``floor_margin_rel``: at a floor node also this fraction of the depth the plan cuts
         there; ``None``: derived from the models' measured error). The peer keeps its
         published constant margin.
+    floor_margin_lateral_mm : ours only: the lateral part (``plan_resection``'s
+        ``floor_margin_lateral_mm``; ``None``: the relative part x the models' largest reach).
     shots_per_round : shots fired between two scans in the closed loop.
     max_rounds : scans + replans of the closed loop (the last round fires all that is left).
     max_tilt_deg : tilt limit of both planners.
@@ -107,6 +109,7 @@ class StudySettings:
     max_shots: int = 60
     floor_margin_mm: float | None = 0.05
     floor_margin_rel: float | None = None  # derived (docs/resection-planner.md, "Safety margin")
+    floor_margin_lateral_mm: float | None = None  # derived, as floor_margin_rel
     shots_per_round: int = 3
     max_rounds: int = 4
     max_tilt_deg: float = 0.0
@@ -165,6 +168,9 @@ class StudySettings:
             raise ValueError(
                 f"StudySettings.floor_margin_rel: expected a number in [0, 10] or None, got {self.floor_margin_rel!r}"
             )
+        lat = self.floor_margin_lateral_mm
+        if lat is not None and (isinstance(lat, bool) or not isinstance(lat, (int, float)) or not (math.isfinite(lat) and 0 <= lat <= 10)):
+            raise ValueError(f"StudySettings.floor_margin_lateral_mm: expected a number in [0, 10] or None, got {lat!r}")
         if not (0 <= self.max_tilt_deg < 90):
             raise ValueError(
                 f"StudySettings.max_tilt_deg: expected 0 <= value < 90, got {self.max_tilt_deg!r}"
@@ -298,6 +304,7 @@ def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int
         reseat_passes=st.reseat_passes if reseat_passes is None else reseat_passes,
         lookahead=st.lookahead,
         floor_margin_rel=st.floor_margin_rel,
+        floor_margin_lateral_mm=st.floor_margin_lateral_mm,
     )
     if st.ftol is not None:
         kw["ftol"] = st.ftol
@@ -312,7 +319,7 @@ def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int
 
     c, v, m = normalize_shots(r.shots, len(models))
     shots = list(zip(c, v, m))
-    return shots, r.predicted, dt, {"status": str(r.status), "success": bool(r.success), "floor_margin_rel": float(r.floor_margin_rel)}
+    return shots, r.predicted, dt, {"status": str(r.status), "success": bool(r.success), "floor_margin_rel": float(r.floor_margin_rel), "floor_margin_lateral_mm": float(r.floor_margin_lateral_mm)}
 
 
 def _rel_text(rel) -> str:
@@ -535,6 +542,8 @@ def time_cli(case: Case, model_files, st: StudySettings, out_dir: Path) -> float
         cmd += ["--floor-margin", str(st.floor_margin_mm)]
     if st.floor_margin_rel is not None:
         cmd += ["--floor-margin-rel", str(st.floor_margin_rel)]
+    if st.floor_margin_lateral_mm is not None:
+        cmd += ["--floor-margin-lateral", str(st.floor_margin_lateral_mm)]
     cmd += ["--out", str(plan), "--overwrite"]
     env = cli_env()
     if not _CLI_WARM:  # one untimed call writes the bytecode an installed package has
