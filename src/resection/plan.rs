@@ -35,7 +35,7 @@
 //!   Gauss-Newton iterations; every iterate is feasible, so every returned plan is.
 
 use super::predict::{
-    compose_cached, direction_tilt, height_map, same_shot, tilt_direction, Composition, Grid,
+    compose_cached, direction_tilt, height_map, same_shot, tilt_direction, Composition, Grid, IBox,
     Params, PassCache, Shot, SurfaceDepth,
 };
 use crate::error::{CoreError, Result};
@@ -274,7 +274,8 @@ struct Ctx<'a, M: SurfaceDepth> {
     guard_shots: Vec<(Shot, Vec<usize>, Vec<f64>)>,
     /// Grid-sized buffers of a Gauss-Newton iteration (residuals, weights, slack, marks),
     /// reused by the next one.
-    scratch: (Vec<f64>, Vec<f64>, Vec<f64>, Vec<bool>),
+    /// (The last element: the boxes on which they differ from their fill values.)
+    scratch: IterScratch,
     /// w(e) rho(e) of every node on the unmoved surface (e = z - t; 0 where z or t is unknown):
     /// `evaluate` takes it at a node whose point has not moved (the same bits as computing it).
     base_terms: Vec<f64>,
@@ -282,6 +283,10 @@ struct Ctx<'a, M: SurfaceDepth> {
     /// shot recomputes only the shots after the first that changed.
     passes: PassCache,
 }
+
+/// A Gauss-Newton iteration's grid-sized buffers: residuals, weights, slack, marks, and the
+/// boxes on which they differ from their fill values.
+type IterScratch = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<bool>, Vec<IBox>);
 
 /// Wall time of the planner's phases (s): where a run's time goes.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -718,11 +723,19 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             }
             // Gain of the shot at node (i, j) over the profile `pr` (each node standing for
             // `wt` nodes); None when it would take a node below L.
+            // (Without a floor L is -inf everywhere and the floor test never refuses; a
+            // candidate whose profile lies inside the grid needs no bounds test: the same
+            // results.)
+            let has_floor = self.has_floor;
             let score = |i: usize, j: usize, pr: &[(isize, isize, f64)], wt: f64| -> Option<f64> {
                 let mut gain = 0.0;
+                let inside = i as isize >= ri
+                    && j as isize >= rj
+                    && (i as isize + ri) < g.ny as isize
+                    && (j as isize + rj) < g.nx as isize;
                 for &(di, dj, dd) in pr {
                     let (ii, jj) = (i as isize + di, j as isize + dj);
-                    if ii < 0 || jj < 0 || ii >= g.ny as isize || jj >= g.nx as isize {
+                    if !inside && (ii < 0 || jj < 0 || ii >= g.ny as isize || jj >= g.nx as isize) {
                         continue;
                     }
                     let idx = ii as usize * g.nx + jj as usize;
@@ -730,7 +743,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                     if e0.is_nan() {
                         continue;
                     }
-                    if dd > 0.0 && floor_ref[idx] - dd < self.low[idx] - 1e-12 {
+                    if has_floor && dd > 0.0 && floor_ref[idx] - dd < self.low[idx] - 1e-12 {
                         return None;
                     }
                     let e1 = e0 - dd;
@@ -861,6 +874,12 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             }
             for t in &comp.tangents {
                 let b = t.b;
+                if !moved && t.v.len() == b.count() {
+                    // The patch's values are in the box's row-major order: their z as they are.
+                    jr.push(t.v.iter().map(|tv| tv[2]).collect());
+                    jg.push(Vec::new());
+                    continue;
+                }
                 let mut vr = Vec::with_capacity(b.count());
                 let mut vg = Vec::with_capacity(if moved { b.count() } else { 0 });
                 for i in b.i0..b.i1 {
@@ -883,17 +902,33 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             // Residuals and IRLS weights per node (in the last iteration's buffers), at the
             // nodes of the tangents' boxes: the only ones the normal equations and the floor
             // rows read (elsewhere the fill values stay).
-            let (mut e, mut w, mut slack, mut mark) = std::mem::take(&mut self.scratch);
+            let (mut e, mut w, mut slack, mut mark, mut written) =
+                std::mem::take(&mut self.scratch);
             let ng = self.g.len();
-            let fill = |v: &mut Vec<f64>, x: f64| {
-                v.clear();
-                v.resize(ng, x);
-            };
-            fill(&mut e, f64::NAN);
-            fill(&mut w, 0.0);
-            fill(&mut slack, f64::INFINITY);
-            mark.clear();
-            mark.resize(ng, false);
+            if e.len() == ng && w.len() == ng && slack.len() == ng && mark.len() == ng {
+                // The last iteration's buffers differ from the fill values on its boxes only.
+                for b in &written {
+                    for i in b.i0..b.i1 {
+                        let r = i * nxg + b.j0..i * nxg + b.j1;
+                        e[r.clone()].fill(f64::NAN);
+                        w[r.clone()].fill(0.0);
+                        slack[r.clone()].fill(f64::INFINITY);
+                        mark[r].fill(false);
+                    }
+                }
+            } else {
+                let fill = |v: &mut Vec<f64>, x: f64| {
+                    v.clear();
+                    v.resize(ng, x);
+                };
+                fill(&mut e, f64::NAN);
+                fill(&mut w, 0.0);
+                fill(&mut slack, f64::INFINITY);
+                mark.clear();
+                mark.resize(ng, false);
+            }
+            written.clear();
+            written.extend(comp.tangents.iter().map(|t| t.b));
             for t in &comp.tangents {
                 let b = t.b;
                 for i in b.i0..b.i1 {
@@ -1091,7 +1126,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 }
             }
             self.recycle(comp);
-            self.scratch = (e, w, slack, mark);
+            self.scratch = (e, w, slack, mark, written);
         }
         Ok((shots, cost, false))
     }
