@@ -189,9 +189,22 @@ def dilate_floor(bound_z, dx: float, dy: float, radius_mm: float):
     if r == 0 or b.size == 0:
         return b.copy()
     ki, kj = int(np.floor(r / dy + 1e-9)), int(np.floor(r / dx + 1e-9))
-    src = np.where(np.isfinite(b), b, -np.inf)
+    known = np.isfinite(b)
+    if not known.any():
+        return b.copy()
+    # Only the floor's bounding box grown by the radius can change (a vessel under part of a
+    # field: a few ms instead of ~14 for a 301 x 301 map at radius 5 nodes).
+    rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
+    i0, i1 = max(rows[0] - ki, 0), min(rows[-1] + ki + 1, b.shape[0])
+    j0, j1 = max(cols[0] - kj, 0), min(cols[-1] + kj + 1, b.shape[1])
+    full = np.full(b.shape, np.nan)
+    full[i0:i1, j0:j1] = _dilate_box(np.where(known, b, -np.inf)[i0:i1, j0:j1], ki, kj, dx, dy, r)
+    return full
+
+
+def _dilate_box(src, ki: int, kj: int, dx: float, dy: float, r: float):
     out = src.copy()
-    ny, nx = b.shape
+    ny, nx = src.shape
     for di in range(-ki, ki + 1):
         for dj in range(-kj, kj + 1):
             if (di == 0 and dj == 0) or (di * dy) ** 2 + (dj * dx) ** 2 > r * r * (1 + 1e-12):

@@ -84,3 +84,26 @@ def test_the_default_is_the_relative_margin_times_the_largest_reach():
     for bad in (-0.1, float("nan"), True, "0.1"):
         with pytest.raises(ValueError, match="floor_margin_lateral_mm"):
             cavityplan.plan_resection(surface, target, models, floor=floor, floor_margin_lateral_mm=bad)
+
+
+def test_dilation_equals_the_brute_force_max_over_the_disk():
+    # Random sparse floors (and an empty one) on an anisotropic grid: the bounding-box shortcut
+    # and the shifted maxima give exactly the max over every node within the radius.
+    rng = np.random.default_rng(0)
+    dx, dy = 0.02, 0.025
+    for k in range(4):
+        b = np.where(rng.random((30, 37)) > 0.97, rng.normal(size=(30, 37)), np.nan)
+        if k == 3:
+            b[:] = np.nan
+        for r in (0.03, 0.1):
+            src = np.where(np.isfinite(b), b, -np.inf)
+            want = np.full(b.shape, -np.inf)
+            for i in range(b.shape[0]):
+                for j in range(b.shape[1]):
+                    for di in range(-6, 7):
+                        for dj in range(-6, 7):
+                            ii, jj = i + di, j + dj
+                            if (di * dy) ** 2 + (dj * dx) ** 2 <= r * r and 0 <= ii < b.shape[0] and 0 <= jj < b.shape[1]:
+                                want[i, j] = max(want[i, j], src[ii, jj])
+            want[np.isneginf(want)] = np.nan
+            np.testing.assert_array_equal(dilate_floor(b, dx, dy, r), want)
