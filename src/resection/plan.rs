@@ -282,6 +282,12 @@ struct Ctx<'a, M: SurfaceDepth> {
     /// First passes of the last composition's shots (`compose_cached`): an appended or removed
     /// shot recomputes only the shots after the first that changed.
     passes: PassCache,
+    /// Shots and cost (bits) of the last refinement that stopped as converged in its first
+    /// iteration without a step ([`Self::refine`]).
+    no_step: Option<(Vec<Shot>, u64)>,
+    /// Each model's flat-surface depth on the node offsets within its reach (the insertion
+    /// scoring's profile), made on the first insertion.
+    profiles: Vec<Vec<(isize, isize, f64)>>,
 }
 
 /// A Gauss-Newton iteration's grid-sized buffers: residuals, weights, slack, marks, and the
@@ -648,6 +654,35 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
     /// The best insertion candidate of every model (None: no admissible candidate).
     fn best_insertions(&mut self, cur: &[f64]) -> Vec<Option<(f64, Shot)>> {
         let t0 = Instant::now();
+        if self.profiles.len() != self.models.len() {
+            let g = self.g;
+            self.profiles = self
+                .models
+                .iter()
+                .zip(&self.reach)
+                .map(|(model, &r)| {
+                    let mut prof: Vec<(isize, isize, f64)> = Vec::new();
+                    if r <= 0.0 {
+                        return prof;
+                    }
+                    let ri = (r / g.dy).ceil() as isize;
+                    let rj = (r / g.dx).ceil() as isize;
+                    for di in -ri..=ri {
+                        for dj in -rj..=rj {
+                            let s =
+                                ((di as f64 * g.dy).powi(2) + (dj as f64 * g.dx).powi(2)).sqrt();
+                            if s < r {
+                                let dd = model.flat_depth(s);
+                                if dd != 0.0 {
+                                    prof.push((di, dj, dd));
+                                }
+                            }
+                        }
+                    }
+                    prof
+                })
+                .collect();
+        }
         let best = self.best_insertion_inner(cur);
         self.times.insertion += t0.elapsed().as_secs_f64();
         best
@@ -685,28 +720,18 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 }
             })
             .collect();
-        for (m, model) in self.models.iter().enumerate() {
+        for m in 0..self.models.len() {
             let mut best: Option<(f64, Shot)> = None;
             let r = self.reach[m];
             if r <= 0.0 {
                 per_model.push(None);
                 continue;
             }
-            // Flat-surface depth profile on the node offsets within the reach.
+            // Flat-surface depth profile on the node offsets within the reach (made once per
+            // plan: a function of the model and the grid).
             let ri = (r / g.dy).ceil() as isize;
             let rj = (r / g.dx).ceil() as isize;
-            let mut prof: Vec<(isize, isize, f64)> = Vec::new();
-            for di in -ri..=ri {
-                for dj in -rj..=rj {
-                    let s = ((di as f64 * g.dy).powi(2) + (dj as f64 * g.dx).powi(2)).sqrt();
-                    if s < r {
-                        let dd = model.flat_depth(s);
-                        if dd != 0.0 {
-                            prof.push((di, dj, dd));
-                        }
-                    }
-                }
-            }
+            let prof: &[(isize, isize, f64)] = &self.profiles[m];
             let stride_i = ((INSERT_STRIDE * r / g.dy).floor() as usize).max(1);
             let stride_j = ((INSERT_STRIDE * r / g.dx).floor() as usize).max(1);
             let mut cands = Vec::new();
@@ -764,7 +789,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
             let (pr, wt) = if cs > 1 {
                 (&coarse[..], (cs * cs) as f64)
             } else {
-                (&prof[..], 1.0)
+                (prof, 1.0)
             };
             let mut ranked: Vec<(f64, usize)> = cands
                 .par_iter()
@@ -777,7 +802,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 let mut exact: Vec<(f64, usize)> = ranked
                     .par_iter()
                     .filter_map(|&(_, k)| {
-                        score(cands[k].0, cands[k].1, &prof, 1.0).map(|gn| (gn, k))
+                        score(cands[k].0, cands[k].1, prof, 1.0).map(|gn| (gn, k))
                     })
                     .collect();
                 exact.sort_by_key(|x| x.1);
@@ -832,6 +857,39 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
 
     /// Joint projected Gauss-Newton over all shots; returns (shots, cost, converged).
     fn refine(
+        &mut self,
+        shots: Vec<Shot>,
+        iters: usize,
+        cost: f64,
+    ) -> Result<(Vec<Shot>, f64, bool)> {
+        // A refinement is a function of its shots and cost (every iteration starts from the
+        // settings' trust radius and composes what it needs): one that stopped as converged in
+        // its first iteration without a step gives that again for the same shots and cost
+        // (the polish after an insertion whose refinement found no step repeated it trial for
+        // trial). Not redone: no iteration, no composition counted.
+        let same = |m: &(Vec<Shot>, u64)| {
+            m.1 == cost.to_bits()
+                && m.0.len() == shots.len()
+                && m.0.iter().zip(&shots).all(|(a, b)| same_shot(a, b))
+        };
+        if iters >= 1 && self.nit < self.s.max_iter && self.no_step.as_ref().is_some_and(same) {
+            return Ok((shots, cost, true));
+        }
+        let nit0 = self.nit;
+        let key = (shots.clone(), cost.to_bits());
+        let out = self.refine_run(shots, iters, cost)?;
+        if out.2
+            && self.nit == nit0 + 1
+            && out.1.to_bits() == key.1
+            && out.0.len() == key.0.len()
+            && out.0.iter().zip(&key.0).all(|(a, b)| same_shot(a, b))
+        {
+            self.no_step = Some(key);
+        }
+        Ok(out)
+    }
+
+    fn refine_run(
         &mut self,
         mut shots: Vec<Shot>,
         iters: usize,
@@ -1603,6 +1661,8 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
         scratch: Default::default(),
         base_terms: Vec::new(),
         passes: PassCache::new(),
+        no_step: None,
+        profiles: Vec::new(),
     };
     cx.base_terms = (0..cx.g.len())
         .map(|idx| {

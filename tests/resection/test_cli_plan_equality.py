@@ -7,9 +7,11 @@ same cost and predicted metrics to 1e-12 (relative).
 One vertical case with a floor and slope-term models (the vessel: floor guard, the slope
 path of the composition, its parallel first pass) and one tilted case (tilt tangents, the
 moved-surface height map). Regenerate the file only for a change that is meant to move plans,
-and say so in the commit. Speed6 changed one count only, with every plan value as before: a
-trial the floor guard refuses is no longer composed, so the vessel's ``nfev`` (compositions) is
-55 instead of 86 (``changes`` in the file)."""
+and say so in the commit. Speed6 changed counts only, with every plan value as before: a
+trial the floor guard refuses is no longer composed, and a refinement that found no step is not
+run again for the same shots and cost, so the vessel's ``nfev`` (compositions) is 53 instead of
+86, its ``nit`` 14 instead of 15 and its ``qp_solves`` 31 instead of 40 (``changes`` in the
+file)."""
 
 import json
 from pathlib import Path
