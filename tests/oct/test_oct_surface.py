@@ -299,6 +299,35 @@ def _rendered_stack(seed, dent_rows, reference_row, n=6, rows=200, cols=200):
     return np.stack(imgs), np.stack(truth)
 
 
+@pytest.mark.parametrize("seed", [38, 39])
+def test_a_reference_line_spread_over_several_rows_does_not_cap_a_crater(seed, tmp_path):
+    """A strong reference line just under the surface, spread over ~5 rows by the log display,
+    crossing a 0.5 mm crater's air: its whole band is suppressed, not only its core (with the
+    core alone the interpolation between its still-bright flanks left a bright band across the
+    crater that the detector took for the surface: 24 % and 76 % of the crater read more than
+    0.1 mm high on these two seeds; a closed loop's rescan of held-out case 08-vessel read 89 %
+    of a crater 0.5 mm high that way)."""
+    import dataclasses
+
+    from cavityplan.heightmap import HeightMap
+    from cavityplan.oct import read_scan, reconstruct
+    from cavityplan.simulate import render_height_map_scan
+    from cavityplan.simulate.heightmap_scan import HeightMapScanSettings
+
+    x = np.arange(-1.0, 1.0001, 0.02)
+    X, Y = np.meshgrid(x, x)
+    z = -0.5 * np.exp(-(X**2 + Y**2) / (2 * 0.3**2))
+    base = HeightMapScanSettings()
+    st = dataclasses.replace(base, oct=dataclasses.replace(base.oct, reference_line_rate=1.0))
+    render_height_map_scan(HeightMap(x, x, z), tmp_path / "s", tissue="agar-0.5%", seed=seed, settings=st, reference=HeightMap(x, x, np.zeros_like(X)))
+    rec = reconstruct(read_scan(tmp_path / "s"), "robust")
+    err = HeightMap(rec.x, rec.y, rec.height_map).resample(HeightMap(x, x, z)).z - z
+    deep = z < -0.1
+    assert np.mean(~np.isfinite(err[deep])) < 0.01
+    assert np.nanmean(np.abs(err[deep]) > 0.1) < 0.005, np.nanmean(np.abs(err[deep]) > 0.1)
+    assert np.nanmean(err[deep]) < 0.045  # the detector's slope bias on the walls (~0.03), no plateau
+
+
 def test_reference_line_inside_tissue_crossing_a_cavity_is_suppressed():
     """A reference line that runs inside the tissue except where it crosses the cavity's air (the
     case bulk speckle hides from the per-column ridge test) is found from the whole stack and does
