@@ -438,6 +438,35 @@ pub struct Composition {
     origin: u64,
 }
 
+/// A known point `p` reached by the beam through `c` along the unit `v` whose model reaches
+/// `r` (`r2` = r^2 (1 + 1e-12), the cheap first test): its offset from the axis
+/// (I - v v^T)(p - c), that offset's length s < r and v.(p - c); None for an unknown height
+/// or a point out of reach. (The one reach test of every pass over a shot's box.)
+#[inline(always)]
+fn reached(
+    p: &[f64; 3],
+    c: &[f64; 3],
+    v: &[f64; 3],
+    r: f64,
+    r2: f64,
+) -> Option<([f64; 3], f64, f64)> {
+    if !p[2].is_finite() {
+        return None;
+    }
+    let e = sub(p, c);
+    let ve = dot(v, &e);
+    let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
+    let s2 = dot(&u, &u);
+    if s2 >= r2 {
+        return None;
+    }
+    let s = s2.sqrt();
+    if s >= r {
+        return None;
+    }
+    Some((u, s, ve))
+}
+
 fn sub(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
@@ -864,21 +893,9 @@ impl PassCache {
             bcos.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
-                    let p = pts[i * nx + j];
-                    if !p[2].is_finite() {
+                    let Some((_, s, _)) = reached(&pts[i * nx + j], &c, &v, r, r2) else {
                         continue;
-                    }
-                    let e = sub(&p, &c);
-                    let ve = dot(&v, &e);
-                    let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
-                    let s2 = dot(&u, &u);
-                    if s2 >= r2 {
-                        continue;
-                    }
-                    let s = s2.sqrt();
-                    if s >= r {
-                        continue;
-                    }
+                    };
                     if slope {
                         let (a, b, _, _) = frame(pts, grid, i, j);
                         let m = cross(&a, &b);
@@ -1192,21 +1209,9 @@ pub fn compose_cached<M: SurfaceDepth>(
             bdist.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
-                    let p = pts[i * nx + j];
-                    if !p[2].is_finite() {
+                    let Some((u, s, ve)) = reached(&pts[i * nx + j], &c, &v, r, r2) else {
                         continue;
-                    }
-                    let e = sub(&p, &c);
-                    let ve = dot(&v, &e);
-                    let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
-                    let s2 = dot(&u, &u);
-                    if s2 >= r2 {
-                        continue;
-                    }
-                    let s = s2.sqrt();
-                    if s >= r {
-                        continue;
-                    }
+                    };
                     // (d and f' filled in after the batch)
                     dep.push(Reached {
                         idx: i * nx + j,
@@ -1233,21 +1238,9 @@ pub fn compose_cached<M: SurfaceDepth>(
         let row = |i: usize, dep: &mut Vec<Reached>, frames: &mut Vec<([f64; 3], [f64; 3])>| {
             let mut any = false;
             for j in bx.j0..bx.j1 {
-                let p = pts[i * nx + j];
-                if !p[2].is_finite() {
+                let Some((u, s, ve)) = reached(&pts[i * nx + j], &c, &v, r, r2) else {
                     continue;
-                }
-                let e = sub(&p, &c);
-                let ve = dot(&v, &e);
-                let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
-                let s2 = dot(&u, &u);
-                if s2 >= r2 {
-                    continue;
-                }
-                let s = s2.sqrt();
-                if s >= r {
-                    continue;
-                }
+                };
                 let cos = if let Some(bs) = &sums {
                     let (a, b) = bs
                         .mean(i, j, kx, ky)
@@ -1298,21 +1291,9 @@ pub fn compose_cached<M: SurfaceDepth>(
             bcos.clear();
             for i in bx.i0..bx.i1 {
                 for j in bx.j0..bx.j1 {
-                    let p = pts[i * nx + j];
-                    if !p[2].is_finite() {
+                    let Some((u, s, ve)) = reached(&pts[i * nx + j], &c, &v, r, r2) else {
                         continue;
-                    }
-                    let e = sub(&p, &c);
-                    let ve = dot(&v, &e);
-                    let u = [e[0] - ve * v[0], e[1] - ve * v[1], e[2] - ve * v[2]];
-                    let s2 = dot(&u, &u);
-                    if s2 >= r2 {
-                        continue;
-                    }
-                    let s = s2.sqrt();
-                    if s >= r {
-                        continue;
-                    }
+                    };
                     let cos = if vert && clean(i, j) {
                         base_cos[i * nx + j]
                     } else {
