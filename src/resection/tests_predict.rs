@@ -537,6 +537,21 @@ fn check_cache_sequence<M: SurfaceDepth>(
     cache.reused
 }
 
+/// The two bump models of the cache tests: a deeper one with a slope term, a shallower one without.
+fn two_bumps() -> (Bump, Bump) {
+    (
+        Bump {
+            depth: 0.12,
+            radius: 0.35,
+            kappa: 0.6,
+        },
+        Bump {
+            depth: 0.08,
+            radius: 0.3,
+            kappa: 0.0,
+        },
+    )
+}
 #[test]
 fn cached_first_passes_give_the_bits_of_a_fresh_composition() {
     // A sequence of compositions through one cache (appending, removing, moving a middle shot,
@@ -544,16 +559,7 @@ fn cached_first_passes_give_the_bits_of_a_fresh_composition() {
     // vertical and tilted, with and without a slope term, with slope averaging.
     let g = Grid::new(-1.0, -1.0, 0.02, 0.02, 101, 91).unwrap();
     let z = wavy(&g);
-    let m0 = Bump {
-        depth: 0.12,
-        radius: 0.35,
-        kappa: 0.6,
-    };
-    let m1 = Bump {
-        depth: 0.08,
-        radius: 0.3,
-        kappa: 0.0,
-    };
+    let (m0, m1) = two_bumps();
     let sm = Smoothed {
         inner: &m0,
         sigma: 0.05,
@@ -716,16 +722,7 @@ fn vertical_heights_at_give_the_bits_of_the_composition() {
     for idx in [g.nx * 40 + 50, g.nx * 41 + 50, g.nx * 12 + 3] {
         z[idx] = f64::NAN;
     }
-    let m0 = Bump {
-        depth: 0.12,
-        radius: 0.35,
-        kappa: 0.6,
-    };
-    let m1 = Bump {
-        depth: 0.08,
-        radius: 0.3,
-        kappa: 0.0,
-    };
+    let (m0, m1) = two_bumps();
     let (n0, n1) = (slope_net(0.11), slope_net(0.3));
     let nodes: Vec<usize> = (0..g.len())
         .filter(|&idx| {
