@@ -496,6 +496,25 @@ struct Reached {
     ve: f64,
 }
 
+impl Reached {
+    /// Node (i, j) of a row of `nx` with its axis offset u, s and v . (P - c) (from [`reached`]);
+    /// the depth and its partials are filled in after the batched model evaluation.
+    #[inline(always)]
+    fn pending(i: usize, j: usize, nx: usize, u: [f64; 3], s: f64, ve: f64) -> Self {
+        Reached {
+            idx: i * nx + j,
+            i,
+            j,
+            d: 0.0,
+            gs: 0.0,
+            gc: 0.0,
+            u,
+            s,
+            ve,
+        }
+    }
+}
+
 /// Neighbour indices (lo, hi) of index k in 0..n for a central difference, one-sided at the edge
 /// or next to an unknown node.
 #[inline]
@@ -1212,18 +1231,7 @@ pub fn compose_cached<M: SurfaceDepth>(
                     let Some((u, s, ve)) = reached(&pts[i * nx + j], &c, &v, r, r2) else {
                         continue;
                     };
-                    // (d and f' filled in after the batch)
-                    dep.push(Reached {
-                        idx: i * nx + j,
-                        i,
-                        j,
-                        d: 0.0,
-                        gs: 0.0,
-                        gc: 0.0,
-                        u,
-                        s,
-                        ve,
-                    });
+                    dep.push(Reached::pending(i, j, nx, u, s, ve));
                     bdist.push(s);
                 }
             }
@@ -1301,18 +1309,7 @@ pub fn compose_cached<M: SurfaceDepth>(
                         let m = cross(&a, &b);
                         -dot(&v, &m) / dot(&m, &m).sqrt()
                     };
-                    // (d and its partials filled in after the batch)
-                    dep.push(Reached {
-                        idx: i * nx + j,
-                        i,
-                        j,
-                        d: 0.0,
-                        gs: 0.0,
-                        gc: 0.0,
-                        u,
-                        s,
-                        ve,
-                    });
+                    dep.push(Reached::pending(i, j, nx, u, s, ve));
                     bdist.push(s);
                     bcos.push(cos);
                 }

@@ -552,6 +552,7 @@ fn two_bumps() -> (Bump, Bump) {
         },
     )
 }
+
 #[test]
 fn cached_first_passes_give_the_bits_of_a_fresh_composition() {
     // A sequence of compositions through one cache (appending, removing, moving a middle shot,
