@@ -101,6 +101,12 @@ class StudySettings:
         and ``delta_mm`` of our planner (``plan_resection``; ``None``: its default).
     reseat_passes, replan_reseat_passes : ``reseat_passes`` of our first plan call and of our
         closed loop's later (replanning) calls.
+    first_floor_margin_rel : ours, closed loop only: the relative part of our floor margin in the
+        first round's plan (``None``: ``floor_margin_rel``). That round is fired before any rescan
+        has calibrated the models, so a larger value there keeps a floor under models that cut
+        shallower than the physics by more than the derived margin covers (the lateral part
+        follows it unless ``floor_margin_lateral_mm`` is set); the later rounds plan with
+        ``floor_margin_rel``. Off by default: docs/resection.md, "Session 9".
     residual_rounds : closed loop only (ours and the peer's): rounds after the main rounds (after
         ``max_rounds``, or as soon as a main plan comes back empty), each planned on a rescan
         with ``residual_overcut_weight`` as the planners' overcut weight and fired whole.
@@ -129,6 +135,7 @@ class StudySettings:
     replan_reseat_passes: int = 0
     residual_rounds: int = 0
     residual_overcut_weight: float = 1.0
+    first_floor_margin_rel: float | None = None
     ftol: float | None = None
     delta_mm: float | None = None
 
@@ -168,6 +175,9 @@ class StudySettings:
             raise ValueError(
                 f"StudySettings.floor_margin_rel: expected a number in [0, 10] or None, got {self.floor_margin_rel!r}"
             )
+        first = self.first_floor_margin_rel
+        if first is not None and (isinstance(first, bool) or not isinstance(first, (int, float)) or not (math.isfinite(first) and 0 <= first <= 10)):
+            raise ValueError(f"StudySettings.first_floor_margin_rel: expected a number in [0, 10] or None, got {first!r}")
         lat = self.floor_margin_lateral_mm
         if lat is not None and (isinstance(lat, bool) or not isinstance(lat, (int, float)) or not (math.isfinite(lat) and 0 <= lat <= 10)):
             raise ValueError(f"StudySettings.floor_margin_lateral_mm: expected a number in [0, 10] or None, got {lat!r}")
@@ -293,7 +303,7 @@ def fit_models(
 
 
 # -- one run -----------------------------------------------------------------------------------------
-def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int, *, overcut_weight=None, reseat_passes=None):
+def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int, *, overcut_weight=None, reseat_passes=None, floor_margin_rel=None):
     from .. import plan_resection
 
     kw = dict(
@@ -303,7 +313,7 @@ def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int
         overcut_weight=st.overcut_weight if overcut_weight is None else overcut_weight,
         reseat_passes=st.reseat_passes if reseat_passes is None else reseat_passes,
         lookahead=st.lookahead,
-        floor_margin_rel=st.floor_margin_rel,
+        floor_margin_rel=st.floor_margin_rel if floor_margin_rel is None else floor_margin_rel,
         floor_margin_lateral_mm=st.floor_margin_lateral_mm,
     )
     if st.ftol is not None:
@@ -423,6 +433,7 @@ def run_method(
             shots, pred, dt, info = _plan_ours(
                 measured, case.target, models, case.floor, st, left, overcut_weight=w,
                 reseat_passes=st.replan_reseat_passes if rounds > 1 else None,
+                floor_margin_rel=st.first_floor_margin_rel if (closed and rounds == 1) else None,
             )
         plan_times.append(dt)
         plan_info.append({**info, "shots": len(shots), **({"residual": True} if residual else {})})
@@ -944,6 +955,12 @@ def build_arg_parser(p=None):
     p.add_argument("--shots-per-round", type=number(int, min=1, what="a shot count"), default=None, help="closed loop: shots fired between scans (default 3; quick 6)")
     p.add_argument("--max-rounds", type=number(int, min=1, what="a round count"), default=None, help="closed loop: most scan-and-replan rounds (default 4; quick 3)")
     p.add_argument(
+        "--first-floor-margin-rel",
+        type=number(float, min=0.0, max=10.0, what="a relative margin"),
+        default=None,
+        help="our closed loop: relative floor margin of the first round's plan, fired before any rescan (default: the derived one)",
+    )
+    p.add_argument(
         "--no-cli-timing", action="store_true", help="skip timing `cavityplan resect` per case"
     )
     p.add_argument(
@@ -953,14 +970,19 @@ def build_arg_parser(p=None):
     return p
 
 
-def run_from_args(args) -> int:
-    st = QUICK if args.quick else StudySettings()
+def settings_from_args(args) -> StudySettings:
+    """The protocol the command line asks for: the default or quick one with its options."""
+    st = asdict(QUICK if args.quick else StudySettings())
     if args.no_cli_timing:
-        st = StudySettings(**{**asdict(st), "cli_timing": False})
-    if args.shots_per_round is not None:
-        st = StudySettings(**{**asdict(st), "shots_per_round": args.shots_per_round})
-    if args.max_rounds is not None:
-        st = StudySettings(**{**asdict(st), "max_rounds": args.max_rounds})
+        st["cli_timing"] = False
+    for name in ("shots_per_round", "max_rounds", "first_floor_margin_rel"):
+        if getattr(args, name) is not None:
+            st[name] = getattr(args, name)
+    return StudySettings(**st)
+
+
+def run_from_args(args) -> int:
+    st = settings_from_args(args)
     rec = resection_study(
         args.out,
         quick=args.quick,
