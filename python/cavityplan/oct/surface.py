@@ -94,6 +94,16 @@ class RobustOptions:
     linearize_db : float
         If > 0, the sub-pixel step and the echo test work on intensities linearised from a
         log display spanning this many dB over ``full_scale`` (0 = on the image as it is).
+    linear_step_db : float
+        If > 0, the sub-pixel row is placed on the steepest rise of intensities linearised from
+        a log display of this many dB (``linearize_db``'s transform), while the path, the
+        credibility test and the echo test stay on the image as it is. On a sloped wall the
+        beam's footprint spreads the edge over depth, and a log display's compression moves its
+        steepest rise up the leading tail: simulated single-shot craters read +14 um high at
+        slope 0.5-1 and +21 um at 1-2 (the log step), +3 to +5 um and +10 to +12 um at
+        35-70 dB (docs/oct.md, "Sloped walls"); not the default because on real B-scans
+        delineated along the top of the bright band it reads deeper than the delineation. 0 (default): the step on the
+        image as it is.
     full_scale : float
         Set from :func:`detect_surfaces`' ``full_scale``.
     intensity : {"auto", "log", "linear"}
@@ -135,6 +145,7 @@ class RobustOptions:
     gamma: object = 1.0
     fixed_pattern: bool = True
     linearize_db: float = 0.0
+    linear_step_db: float = 0.0
     full_scale: float = 255.0
     intensity: str = "auto"
 
@@ -155,6 +166,12 @@ class RobustOptions:
             raise ValueError(f"gamma: expected 'auto' or a number > 0, got {self.gamma!r}")
         if self.above_margin < 0 or self.prior_bscans < 0:
             raise ValueError("above_margin, prior_bscans: must be >= 0")
+        for f in ("linearize_db", "linear_step_db"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{f}: must be a finite number >= 0 (0 = off), got {v!r}")
+        if self.linearize_db > 0 and self.linear_step_db > 0:
+            raise ValueError("linearize_db, linear_step_db: set one of them (linearize_db already places the step on linear intensities)")
         if self.intensity not in ("auto", "log", "linear"):
             raise ValueError(f"intensity: expected 'auto', 'log' or 'linear', got {self.intensity!r}")
         jc = tuple((int(j), float(c)) for j, c in self.jump_costs)
@@ -362,6 +379,7 @@ class _Prepared:
     base: np.ndarray  # (B, R, C) cost without the B-scan prior
     noise: np.ndarray  # (B,) robust noise of that gradient per image
     fine: np.ndarray  # (B, R, C) the lightly smoothed image itself
+    step_grad: np.ndarray | None = None  # (B, R, C) gradient that places the row (linear_step_db)
 
 
 def _otsu_batch(s: np.ndarray, valid_from: np.ndarray) -> np.ndarray:
@@ -564,19 +582,41 @@ def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared
     base = _core.surface_cost_stack(
         sm, pad, thr.astype(np.float32), floor, float(opt.step_weight), int(opt.step_window), float(opt.above_weight), float(opt.above_pixels), int(opt.above_margin)
     )
-    fgrad = np.zeros_like(fine)
-    np.subtract(fine[:, 2:], fine[:, :-2], out=fgrad[:, 1:-1])
-    fgrad *= 0.5
-    return _Prepared(fgrad, base, _mad_noise(fine), fine)
+    step_grad = None
+    if opt.linear_step_db > 0:
+        alpha = opt.linear_step_db * np.log(10.0) / 10.0
+        lin = np.exp(alpha * (fine / np.float32(opt.full_scale) - 1.0)).astype(np.float32)
+        step_grad = _axial_gradient(lin)
+    return _Prepared(_axial_gradient(fine), base, _mad_noise(fine), fine, step_grad)
 
 
-def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: float) -> np.ndarray:
+def _axial_gradient(img: np.ndarray) -> np.ndarray:
+    """Central difference along the rows (axis 1), 0 on the first and last row."""
+    g = np.zeros_like(img)
+    np.subtract(img[:, 2:], img[:, :-2], out=g[:, 1:-1])
+    g *= 0.5
+    return g
+
+
+def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: float, step_grad: np.ndarray | None = None) -> np.ndarray:
     """Snaps each path row to the gradient peak within +-2 rows, then sub-pixel interpolation.
 
     The gradient of a Gaussian-blurred step is a Gaussian, so a parabola through the logs of the
     three samples around the peak is exact for it (a plain parabola locks towards pixel centres);
-    where a sample is not positive the plain parabola is used.
+    where a sample is not positive the plain parabola is used. With ``step_grad`` the row is
+    placed on that gradient's peak instead (where it has a positive one within the window),
+    and ``grad`` only decides whether the column is credible.
     """
+    out, credible = _place(grad, path)
+    credible = credible > min_snr * noise[:, None]
+    if step_grad is not None:
+        alt, g_alt = _place(step_grad, path)
+        out = np.where(g_alt > 0, alt, out)
+    return np.where(credible, out, np.nan)
+
+
+def _place(grad: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel row of the gradient peak within +-2 rows of each path row, and the peak value."""
     b, r, c = grad.shape
     bi = np.arange(b)[:, None]
     ci = np.arange(c)[None, :]
@@ -595,9 +635,7 @@ def _refine(grad: np.ndarray, path: np.ndarray, noise: np.ndarray, min_snr: floa
         lm, l0, lp = (np.log(np.where(pos, v, 1.0)) for v in (gm, g0, gp))
         lden = lm - 2.0 * l0 + lp
         off = np.where(pos & (lden < 0), 0.5 * (lm - lp) / lden, off)
-    out = peak + np.clip(off, -1.0, 1.0)
-    credible = g0 > min_snr * noise[:, None]
-    return np.where(credible, out, np.nan)
+    return peak + np.clip(off, -1.0, 1.0), g0
 
 
 def _paths(base: np.ndarray, opt: RobustOptions, prior: np.ndarray | None = None) -> np.ndarray:
@@ -622,11 +660,11 @@ def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progres
         sm, _, pad = _smooth(stack[idx], opt, denoised)
         opt = replace(opt, gamma=display_gamma([sm[k, pad[k] :] for k in range(len(idx))]))
     prep = _prepare_progress(stack, opt, denoised, progress)
-    rows = _refine(prep.grad, _paths(prep.base, opt), prep.noise, opt.min_snr)
+    rows = _refine(prep.grad, _paths(prep.base, opt), prep.noise, opt.min_snr, prep.step_grad)
     if stack.shape[0] > 1 and opt.prior_weight > 0 and opt.prior_bscans > 0:
         # Continuity across B-scans: redo the search pulled towards the neighbours' surfaces.
         prior = _neighbour_median(rows, opt.prior_bscans)
-        rows = _refine(prep.grad, _paths(prep.base, opt, prior), prep.noise, opt.min_snr)
+        rows = _refine(prep.grad, _paths(prep.base, opt, prior), prep.noise, opt.min_snr, prep.step_grad)
     window = _echo_rows(opt)
     if window > 0:
         if opt.echo_sigma_rows > 0 and not denoised:
