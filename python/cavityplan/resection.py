@@ -588,6 +588,8 @@ def resect_main(args) -> int:
         floor_margin_mm=args.floor_margin,
         floor_margin_rel=args.floor_margin_rel,
         floor_margin_lateral_mm=args.floor_margin_lateral,
+        lookahead=args.lookahead,
+        reseat_passes=args.reseat_passes,
     )
     plan.save(out, overwrite=args.overwrite)
     print(f"plan: {len(plan.shots)} shot(s), status {plan.status} ({plan.message})")
@@ -618,6 +620,8 @@ def add_resect_parser(sub) -> None:
     r.add_argument("--floor-margin", type=number(float, min=0.0, what="a margin in mm"), default=None, metavar="MM", help="safety margin above the floor, mm (default: 2 x the models' validation RMSE, else 0.05)")
     r.add_argument("--floor-margin-rel", type=number(float, min=0.0, max=10.0, what="a fraction of the cut"), default=None, metavar="REL", help=f"relative margin: at a floor node also keep this fraction of the depth cut there (default: 2 x the models' validation RMSE relative to their depth at the axis, else {FLOOR_MARGIN_REL:g}; 0: the fixed margin only)")
     r.add_argument("--floor-margin-lateral", type=number(float, min=0.0, max=10.0, what="a distance in mm"), default=None, metavar="MM", help="lateral margin: the floor bound of every node within MM holds at a node (a crater wall that far further out than predicted keeps the margin; default: the relative margin x the largest reach radius of the models; 0: off)")
+    r.add_argument("--lookahead", type=number(int, min=0, max=100, what="a count of look-ahead shots (integer)"), default=0, metavar="N", help="when no shot pays on the current surface, try the N best insertions with a refinement around them (default 0; with --reseat-passes 1 the held-out mean dice rose 0.006 at 3-8x the plan time: docs/resection.md)")
+    r.add_argument("--reseat-passes", type=number(int, min=0, max=100, what="a pass count (integer)"), default=0, metavar="N", help="passes that move each shot to the best insertion point of the plan without it, kept where the cost falls (default 0)")
     r.add_argument("--out", required=True, metavar="PLAN.json", help="plan file to write")
     r.add_argument("--overwrite", action="store_true", help="replace an existing plan file")
     r.add_argument("--no-progress", action="store_true", help="no progress bars (reconstruction of a scan folder)")

@@ -339,3 +339,33 @@ def test_lookahead_keeps_the_floor_never_raises_the_cost_and_is_checked():
     assert kept >= 1
     with pytest.raises(ValueError, match="lookahead"):
         plan_resection(s0, s0.with_z(s0.z - 0.1), models, lookahead=-1)
+
+
+def test_cli_resect_lookahead_and_reseat_passes_reach_the_planner(tmp_path, capsys):
+    """``--lookahead`` and ``--reseat-passes`` give the plan of ``plan_resection(lookahead=,
+    reseat_passes=)`` (a full-size well case where both change the plan: one look-ahead shot
+    kept, two re-seatings); bad counts are refused with the option named."""
+    import json
+    from pathlib import Path
+
+    from cavityplan.cli import main
+    from cavityplan.simulate.resection_cases import resection_case
+
+    data = Path(__file__).parent / "data" / "plan_equality"
+    c = resection_case("well", seed=2)
+    files = [str(data / f"{s}-H1.json") for s in c["case"]["settings"]]
+    c["surface"].save(tmp_path / "s.npz")
+    c["target"].save(tmp_path / "t.npz")
+    argv = ["resect", "--surface", str(tmp_path / "s.npz"), "--target", str(tmp_path / "t.npz")] + [a for f in files for a in ("--model", f)]
+    api = plan_resection(c["surface"], c["target"], files, lookahead=1, reseat_passes=1)
+    plain = plan_resection(c["surface"], c["target"], files)
+    assert api.lookaheads >= 1 and api.reseats >= 1 and len(api.shots) != len(plain.shots)
+    assert main(argv + ["--lookahead", "1", "--reseat-passes", "1", "--out", str(tmp_path / "p.json")]) == 0
+    d = json.loads((tmp_path / "p.json").read_text())
+    assert [s["center_mm"] for s in d["shots"]] == [s["center_mm"] for s in api.shots]
+    assert d["planner"]["lookaheads"] == api.lookaheads and d["planner"]["reseats"] == api.reseats
+    capsys.readouterr()
+    for opt, bad in (("--lookahead", "-1"), ("--lookahead", "1.5"), ("--reseat-passes", "x")):
+        with pytest.raises(SystemExit):
+            main(argv + [opt, bad, "--out", str(tmp_path / "q.json")])
+        assert opt in capsys.readouterr().err
