@@ -368,3 +368,30 @@ def test_study_command_line_options_reach_the_protocol(capsys):
         with pytest.raises(SystemExit):
             ap.parse_args(["out", "--first-floor-margin-rel", bad])
         assert "--first-floor-margin-rel" in capsys.readouterr().err
+
+
+def test_speed_summary_says_whether_the_cli_was_timed():
+    """The summary's speed line says "CLI included" only when every case's CLI call was timed
+    (``cli_timing=False`` compares the in-process calls alone, and says so)."""
+    def run(case, method, t):
+        return {"case": case, "method": method, "dice": 0.9, "plan_time_s": [t], "floor_violation_mm3": 0.0}
+
+    runs = [run("a", "ff", 0.2), run("a", "peer-ff", 1.0), run("b", "ff", 0.1), run("b", "peer-ff", 0.8)]
+    timed = study._summary({"runs": runs, "cli_times_s": {"a": 0.4, "b": 0.3}})
+    (key,) = [k for k in timed if k.startswith("speed")]
+    assert "CLI included" in key and timed[key].startswith("2.50")  # a: 1.0 / 0.4
+    untimed = study._summary({"runs": runs, "cli_times_s": {}})
+    (key,) = [k for k in untimed if k.startswith("speed")]
+    assert "CLI included" not in key and "not timed" in key and untimed[key].startswith("5.00")  # a: 1.0 / 0.2
+
+
+def test_floor_summary_counts_ours_and_the_peer_apart():
+    """The zero-violation target is our planner's: the summary counts our runs against it and
+    the peer's beside it."""
+    def run(method, viol):
+        return {"case": "a", "method": method, "dice": 0.9, "plan_time_s": [], "floor_violation_mm3": viol}
+
+    s = study._summary({"runs": [run("ff", 0.0), run("cl", 0.0), run("peer-ff", 1e-4), run("peer-cl", 0.0)]})
+    assert s["runs with a floor violation"] == "ours 0 of 2 (met); the peer 1 of 2"
+    s = study._summary({"runs": [run("ff", 2e-5), run("cl", 0.0)]})
+    assert s["runs with a floor violation"] == "ours 1 of 2 (NOT met)"

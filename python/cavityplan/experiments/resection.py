@@ -731,14 +731,21 @@ def _summary(record: dict) -> dict:
         if by["peer-clc"]:
             pc = _mean(by["peer-clc"], "dice")
             out["margin over the peer with our depth correction"] = f"{cl - pc:+.3f}"
-    nviol = sum(1 for r in rows if r["floor_violation_mm3"] > 0)
-    out["runs with a floor violation"] = (
-        f"{nviol} of {len(rows)} ({'met' if nviol == 0 else 'NOT met'})"
-    )
+    # The target is our planner's; the peer's runs are counted beside it.
+    ours = [r for r in rows if not r["method"].startswith("peer")]
+    peer = [r for r in rows if r["method"].startswith("peer")]
+    nviol = sum(1 for r in ours if r["floor_violation_mm3"] > 0)
+    line = f"ours {nviol} of {len(ours)} ({'met' if nviol == 0 else 'NOT met'})"
+    if peer:
+        line += f"; the peer {sum(1 for r in peer if r['floor_violation_mm3'] > 0)} of {len(peer)}"
+    out["runs with a floor violation"] = line
     speed = _speed_rows(record)
     if speed:
         worst = min(min(r["ratio"], r["ratio_cli"] if r["ratio_cli"] is not None else np.inf) for r in speed)
-        out["speed: smallest per-case ratio peer plan / our plan (CLI included)"] = (
+        # (without CLI timing only the in-process calls are compared: the label says so)
+        timed = all(r["ratio_cli"] is not None for r in speed)
+        what = "CLI included" if timed else "in process only: the CLI was not timed"
+        out[f"speed: smallest per-case ratio peer plan / our plan ({what})"] = (
             f"{worst:.2f} (target >= 2: {'met' if worst >= 2 else 'NOT met'})"
         )
     return out
