@@ -169,18 +169,10 @@ class StudySettings:
             raise ValueError(
                 f"StudySettings.floor_margin_mm: expected a number >= 0 or None, got {self.floor_margin_mm!r}"
             )
-        if self.floor_margin_rel is not None and (isinstance(self.floor_margin_rel, bool) or not isinstance(self.floor_margin_rel, (int, float)) or not (
-            math.isfinite(self.floor_margin_rel) and 0 <= self.floor_margin_rel <= 10
-        )):
-            raise ValueError(
-                f"StudySettings.floor_margin_rel: expected a number in [0, 10] or None, got {self.floor_margin_rel!r}"
-            )
-        first = self.first_floor_margin_rel
-        if first is not None and (isinstance(first, bool) or not isinstance(first, (int, float)) or not (math.isfinite(first) and 0 <= first <= 10)):
-            raise ValueError(f"StudySettings.first_floor_margin_rel: expected a number in [0, 10] or None, got {first!r}")
-        lat = self.floor_margin_lateral_mm
-        if lat is not None and (isinstance(lat, bool) or not isinstance(lat, (int, float)) or not (math.isfinite(lat) and 0 <= lat <= 10)):
-            raise ValueError(f"StudySettings.floor_margin_lateral_mm: expected a number in [0, 10] or None, got {lat!r}")
+        for name in ("floor_margin_rel", "first_floor_margin_rel", "floor_margin_lateral_mm"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 <= v <= 10)):
+                raise ValueError(f"StudySettings.{name}: expected a number in [0, 10] or None, got {v!r}")
         if not (0 <= self.max_tilt_deg < 90):
             raise ValueError(
                 f"StudySettings.max_tilt_deg: expected 0 <= value < 90, got {self.max_tilt_deg!r}"

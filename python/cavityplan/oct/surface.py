@@ -101,9 +101,9 @@ class RobustOptions:
         beam's footprint spreads the edge over depth, and a log display's compression moves its
         steepest rise up the leading tail: simulated single-shot craters read +14 um high at
         slope 0.5-1 and +21 um at 1-2 (the log step), +3 to +5 um and +10 to +12 um at
-        35-70 dB (docs/oct.md, "Sloped walls"); not the default because on real B-scans
-        delineated along the top of the bright band it reads deeper than the delineation. 0 (default): the step on the
-        image as it is.
+        35-70 dB (docs/oct.md, "Sloped walls"). 0 (default): the step on the image as it is
+        (on real B-scans delineated along the top of the bright band, the option reads deeper
+        than the delineation).
     full_scale : float
         Set from :func:`detect_surfaces`' ``full_scale``.
     intensity : {"auto", "log", "linear"}
@@ -545,10 +545,13 @@ def _inpaint_rows(img: np.ndarray, rows: np.ndarray) -> np.ndarray:
 
 
 def _linear(img: np.ndarray, opt: RobustOptions) -> np.ndarray:
-    if opt.linearize_db <= 0:
-        return img
-    alpha = opt.linearize_db * np.log(10.0) / 10.0
-    return np.exp(alpha * (img / np.float32(opt.full_scale) - 1.0)).astype(np.float32)
+    return _linearised(img, opt.linearize_db, opt.full_scale) if opt.linearize_db > 0 else img
+
+
+def _linearised(img: np.ndarray, db: float, full_scale: float) -> np.ndarray:
+    """Intensities of a log display spanning ``db`` dB over ``full_scale`` (1 at full scale)."""
+    alpha = db * np.log(10.0) / 10.0
+    return np.exp(alpha * (img / np.float32(full_scale) - 1.0)).astype(np.float32)
 
 
 def _smooth(stack: np.ndarray, opt: RobustOptions, denoised: bool):
@@ -582,11 +585,7 @@ def _prepare(stack: np.ndarray, opt: RobustOptions, denoised: bool) -> _Prepared
     base = _core.surface_cost_stack(
         sm, pad, thr.astype(np.float32), floor, float(opt.step_weight), int(opt.step_window), float(opt.above_weight), float(opt.above_pixels), int(opt.above_margin)
     )
-    step_grad = None
-    if opt.linear_step_db > 0:
-        alpha = opt.linear_step_db * np.log(10.0) / 10.0
-        lin = np.exp(alpha * (fine / np.float32(opt.full_scale) - 1.0)).astype(np.float32)
-        step_grad = _axial_gradient(lin)
+    step_grad = _axial_gradient(_linearised(fine, opt.linear_step_db, opt.full_scale)) if opt.linear_step_db > 0 else None
     return _Prepared(_axial_gradient(fine), base, _mad_noise(fine), fine, step_grad)
 
 
