@@ -47,11 +47,17 @@ def test_linear_step_halves_the_wall_bias_and_keeps_the_flat_surface(crater):
     assert lin[0.5][1] >= 0.99 * base[0.5][1] and lin[0.0][1] >= 0.99 * base[0.0][1]  # coverage kept
 
 
-def test_linear_step_off_is_the_default_detector_bit_for_bit(crater):
-    img = read_scan(crater, progress=False).images[len(read_scan(crater, progress=False).images) // 2]
-    a = detect_surface(img, "robust")
-    b = detect_surface(img, "robust", linear_step_db=0.0)
-    np.testing.assert_array_equal(a, b)
+def test_linear_step_keeps_the_credible_columns_and_moves_rows_down_only_a_little(crater):
+    """The option changes where a row is placed, not which columns are credible: the same NaN
+    columns as the default; rows move down (deeper) on the walls, by at most what the +-2-row window and the sub-pixel step allow."""
+    imgs = read_scan(crater, progress=False).images
+    img = imgs[len(imgs) // 2]
+    a = detect_surface(img, "robust", full_scale=65535.0)  # the renderer writes 16-bit PNGs
+    b = detect_surface(img, "robust", full_scale=65535.0, linear_step_db=55.0)
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    d = (b - a)[np.isfinite(a)]
+    assert np.median(d) >= 0.0 and np.percentile(d, 95) > 0.5  # some wall rows move > 0.5 row deeper
+    assert np.max(np.abs(d)) <= 6.0 + 1e-9  # both rows lie within 3 rows of the same path row (+-2 and the sub-pixel step)
 
 
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), True, "55"])
