@@ -69,3 +69,14 @@ def test_linear_step_db_bad_values_are_named(bad):
 def test_linear_step_and_linearize_are_exclusive():
     with pytest.raises(ValueError, match="linearize_db, linear_step_db"):
         RobustOptions(linearize_db=40.0, linear_step_db=40.0)
+
+
+@pytest.mark.parametrize("opt", ["linear_step_db", "linearize_db"])
+def test_linearising_above_full_scale_is_an_error_not_a_silent_fallback(crater, opt):
+    """A 16-bit B-scan with the default full_scale = 255 overflowed the linearisation, and every
+    column fell back to the log step without a word; now the call names full_scale."""
+    img = read_scan(crater, progress=False).images[0]
+    assert img.max() > 255
+    with pytest.raises(ValueError, match=f"full_scale: .*above full_scale = 255.*{opt}"):
+        detect_surface(img, "robust", **{opt: 55.0})
+    detect_surface(img, "robust", full_scale=65535.0, **{opt: 55.0})  # the right scale works

@@ -653,6 +653,16 @@ def _robust_stack(stack: np.ndarray, opt: RobustOptions, denoised: bool, progres
         # weak first boundary then fails the noise test in 23 % of the columns.)
         stack, _span_db = log_compress(stack)
         opt = replace(opt, full_scale=255.0)
+    if opt.linearize_db > 0 or opt.linear_step_db > 0:
+        # Above full scale the linearisation overflows (exp of a large number) and the option
+        # would silently fall back to the log step in every column.
+        top = float(np.max(stack)) if stack.size else 0.0
+        if top > opt.full_scale * (1.0 + 1e-6):
+            which = "linearize_db" if opt.linearize_db > 0 else "linear_step_db"
+            raise ValueError(
+                f"full_scale: the images reach {top:.6g}, above full_scale = {opt.full_scale:.6g}; {which} needs the display's "
+                "full scale (for example 65535 for 16-bit images)"
+            )
     if opt.gamma == "auto":
         # One gamma per stack (a property of the export), from up to 8 evenly spaced B-scans.
         idx = np.unique(np.linspace(0, stack.shape[0] - 1, min(8, stack.shape[0])).round().astype(np.int64))
