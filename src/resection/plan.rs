@@ -877,7 +877,7 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         }
         let nit0 = self.nit;
         let key = (shots.clone(), cost.to_bits());
-        let out = self.refine_run(shots, iters, cost)?;
+        let out = self.refine_run(shots, iters, cost, None)?;
         if out.2
             && self.nit == nit0 + 1
             && out.1.to_bits() == key.1
@@ -889,11 +889,27 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
         Ok(out)
     }
 
+    /// A trial's refinement (look-ahead, re-seating): it pays only below `goal`. It stops as
+    /// not converged once the cost cannot reach the goal in the iterations left at the last
+    /// iteration's decrease each (Gauss-Newton's decreases shrink as it converges; the caller
+    /// rejects it then). On the 24 study and held-out cases the plans are the same as with
+    /// every trial run to its end, in 13 % less time (docs/resection.md, "Session 10").
+    fn refine_trial(
+        &mut self,
+        shots: Vec<Shot>,
+        iters: usize,
+        cost: f64,
+        goal: f64,
+    ) -> Result<(Vec<Shot>, f64, bool)> {
+        self.refine_run(shots, iters, cost, Some(goal))
+    }
+
     fn refine_run(
         &mut self,
         mut shots: Vec<Shot>,
         iters: usize,
         mut cost: f64,
+        goal: Option<f64>,
     ) -> Result<(Vec<Shot>, f64, bool)> {
         if shots.is_empty() {
             return Ok((shots, cost, true));
@@ -1153,9 +1169,19 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
                 let ratio = (cost - ev.cost) / pred;
                 if ev.feasible && ev.cost < cost && ratio > 1e-4 {
                     let rel = (cost - ev.cost) / cost.max(1e-300);
+                    let decrease = cost - ev.cost;
                     shots = cand;
                     cost = ev.cost;
                     accepted = true;
+                    if let Some(g) = goal {
+                        let left = iters.saturating_sub(done) as f64;
+                        if cost - decrease * left >= g {
+                            self.recycle(cc);
+                            self.recycle(comp);
+                            self.scratch = (e, w, slack, mark, written);
+                            return Ok((shots, cost, false));
+                        }
+                    }
                     let stepn = dth.amax();
                     if ratio > 0.75 && stepn > 0.5 * tr {
                         tr *= 2.0;
@@ -1496,6 +1522,33 @@ impl<'a, M: SurfaceDepth> Ctx<'a, M> {
     }
 }
 
+/// One re-seating trial: shot `k` taken out, the best insertion on what is left put in its place
+/// (last), refined; its shots and cost when that lowers `cost` by more than `min_gain`.
+fn reseat_trial<M: SurfaceDepth>(
+    cx: &mut Ctx<'_, M>,
+    shots: &[Shot],
+    k: usize,
+    cost: f64,
+    min_gain: f64,
+    iters: usize,
+) -> Result<Option<(Vec<Shot>, f64)>> {
+    let mut trial = shots.to_vec();
+    trial.remove(k);
+    let comp = cx.compose(&trial, Params::None, false)?;
+    let hm = height_map(&cx.g, &comp);
+    let Some((_, shot)) = cx.best_insertion(&hm) else {
+        return Ok(None);
+    };
+    trial.push(shot);
+    let comp = cx.compose(&trial, Params::None, false)?;
+    let ev = cx.evaluate(&comp);
+    if !ev.feasible {
+        return Ok(None);
+    }
+    let (s2, c2, _) = cx.refine_trial(trial, iters, ev.cost, cost - min_gain)?;
+    Ok((c2 < cost - min_gain).then_some((s2, c2)))
+}
+
 /// Plans a resection. See the module docs for the problem and the method.
 pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> Result<PlanOutcome> {
     let t0 = Instant::now();
@@ -1770,7 +1823,8 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
                     if !ev.feasible {
                         continue;
                     }
-                    let (s2, c2, _) = cx.refine(trial, settings.refine_iter * 2, ev.cost)?;
+                    let (s2, c2, _) =
+                        cx.refine_trial(trial, settings.refine_iter * 2, ev.cost, cost - min_gain)?;
                     if c2 < cost - min_gain {
                         shots = s2;
                         cost = c2;
@@ -1870,24 +1924,14 @@ pub fn plan<M: SurfaceDepth>(problem: &Problem<'_, M>, settings: &Settings) -> R
             pass += 1;
             let mut k = 0;
             while k < shots.len() && cx.nit < settings.max_iter {
-                let mut trial = shots.clone();
-                trial.remove(k);
-                let comp = cx.compose(&trial, Params::None, false)?;
-                let hm = height_map(&g, &comp);
-                if let Some((_, shot)) = cx.best_insertion(&hm) {
-                    trial.push(shot);
-                    let comp = cx.compose(&trial, Params::None, false)?;
-                    let ev = cx.evaluate(&comp);
-                    if ev.feasible {
-                        let (s2, c2, _) = cx.refine(trial, settings.refine_iter * 2, ev.cost)?;
-                        if c2 < cost - min_gain {
-                            shots = s2;
-                            cost = c2;
-                            improved = true;
-                            reseats += 1;
-                            continue;
-                        }
-                    }
+                let trial =
+                    reseat_trial(&mut cx, &shots, k, cost, min_gain, settings.refine_iter * 2)?;
+                if let Some((s2, c2)) = trial {
+                    shots = s2;
+                    cost = c2;
+                    improved = true;
+                    reseats += 1;
+                    continue;
                 }
                 k += 1;
             }
