@@ -334,23 +334,42 @@ def test_residual_rounds_and_planner_options_of_the_protocol(tiny_case, tmp_path
 
 @needs_planner
 @needs_prediction
-def test_first_round_floor_margin_applies_to_the_closed_loops_first_plan_only(tiny_case, tmp_path):
-    """``first_floor_margin_rel``: our closed loop's first plan keeps that relative floor margin,
-    its replans and the feed-forward plan keep ``floor_margin_rel``; bad values are named."""
+def test_first_round_floor_margin_applies_to_every_plan_fired_before_a_rescan(tiny_case, tmp_path):
+    """``first_floor_margin_rel``: the closed loop's first plan and the feed-forward plan keep at
+    least that relative floor margin (the given ``floor_margin_rel`` when larger), the replans
+    ``floor_margin_rel``; on by default (0.2); None turns it off; bad values are named."""
     cases, mfile = tiny_case
     case = study.read_cases(cases)[0]
     models = [DepthModel.load(mfile)]
     base = dict(max_shots=6, shots_per_round=1, max_rounds=3, floor_margin_mm=0.05, floor_margin_rel=0.1, cli_timing=False, scan_lateral_mm=0.04, scan_bscan_mm=0.08)
+    assert study.StudySettings().first_floor_margin_rel == 0.2
     st = study.StudySettings(**base, first_floor_margin_rel=0.4)
     rec, _, _ = study.run_method("cl-raw", case, models, case.settings, st, seed=3, out_dir=tmp_path / "a")
     rels = [p["floor_margin_rel"] for p in rec["plans"]]
     assert len(rels) >= 2, rec["plans"]  # a replan happened, so the later rounds are checked too
     assert rels[0] == 0.4 and all(r == 0.1 for r in rels[1:])
     ff, _, _ = study.run_method("ff", case, models, case.settings, st, seed=3, out_dir=tmp_path / "b")
-    assert [p["floor_margin_rel"] for p in ff["plans"]] == [0.1]
+    assert [p["floor_margin_rel"] for p in ff["plans"]] == [0.4]
+    # Below the given margin it is the given one; None: floor_margin_rel everywhere.
+    for first, want in ((0.05, 0.1), (None, 0.1)):
+        st = study.StudySettings(**base, first_floor_margin_rel=first)
+        ff, _, _ = study.run_method("ff", case, models, case.settings, st, seed=3, out_dir=tmp_path / f"c{first}")
+        assert [p["floor_margin_rel"] for p in ff["plans"]] == [want]
+    # With the derived margin: the larger of the two.
+    derived = plan_resection_rel(case, models)
+    st = study.StudySettings(**{**base, "floor_margin_rel": None}, first_floor_margin_rel=0.0)
+    ff, _, _ = study.run_method("ff", case, models, case.settings, st, seed=3, out_dir=tmp_path / "d")
+    assert [p["floor_margin_rel"] for p in ff["plans"]] == [derived]
     for bad in (-0.1, float("nan"), True, "0.2", 11.0):
         with pytest.raises(ValueError, match="first_floor_margin_rel"):
             study.StudySettings(first_floor_margin_rel=bad).validate()
+
+
+def plan_resection_rel(case, models) -> float:
+    """The relative floor margin ``plan_resection`` derives for these models."""
+    from cavityplan import plan_resection
+
+    return float(plan_resection(case.surface, case.target, models, floor=case.floor, max_shots=1).floor_margin_rel)
 
 
 def test_study_command_line_options_reach_the_protocol(capsys):
@@ -358,8 +377,8 @@ def test_study_command_line_options_reach_the_protocol(capsys):
     ``--no-cli-timing`` set those protocol fields and leave the others at their defaults; a
     margin outside [0, 10] or not a number is refused with the option named."""
     ap = study.build_arg_parser()
-    st = study.settings_from_args(ap.parse_args(["out", "--first-floor-margin-rel", "0.2", "--shots-per-round", "2", "--max-rounds", "5", "--no-cli-timing"]))
-    assert (st.first_floor_margin_rel, st.shots_per_round, st.max_rounds, st.cli_timing) == (0.2, 2, 5, False)
+    st = study.settings_from_args(ap.parse_args(["out", "--first-floor-margin-rel", "0.3", "--shots-per-round", "2", "--max-rounds", "5", "--no-cli-timing"]))
+    assert (st.first_floor_margin_rel, st.shots_per_round, st.max_rounds, st.cli_timing) == (0.3, 2, 5, False)
     assert st.floor_margin_rel == study.StudySettings().floor_margin_rel and st.max_shots == study.StudySettings().max_shots
     plain = study.settings_from_args(ap.parse_args(["out"]))
     assert plain == study.StudySettings()

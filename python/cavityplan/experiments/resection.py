@@ -101,12 +101,16 @@ class StudySettings:
         and ``delta_mm`` of our planner (``plan_resection``; ``None``: its default).
     reseat_passes, replan_reseat_passes : ``reseat_passes`` of our first plan call and of our
         closed loop's later (replanning) calls.
-    first_floor_margin_rel : ours, closed loop only: the relative part of our floor margin in the
-        first round's plan (``None``: ``floor_margin_rel``). That round is fired before any rescan
-        has calibrated the models, so a larger value there keeps a floor under models that cut
-        shallower than the physics by more than the derived margin covers (the lateral part
-        follows it unless ``floor_margin_lateral_mm`` is set); the later rounds plan with
-        ``floor_margin_rel``. Off by default: docs/resection.md, "Session 9".
+    first_floor_margin_rel : ours: the relative part of our floor margin, at least, in every plan
+        fired before any rescan has calibrated the models: the feed-forward plan and the closed
+        loop's first round (the derived or given ``floor_margin_rel`` when that is larger; the
+        lateral part follows it unless ``floor_margin_lateral_mm`` is set). The closed loop's
+        later rounds plan with ``floor_margin_rel``. Default ``FIRST_FLOOR_MARGIN_REL`` (0.2): a
+        shot stacked on another cuts 8-20 % deeper in the simulator than the composed models
+        predict (docs/resection.md, "Where the dice is lost"), which the models' single-shot
+        validation error cannot show; with the derived margin alone, models 15 % too shallow or
+        a gel 30 % softer than fitted crossed a vessel's floor in 2-6 of 16 runs
+        (docs/resection.md, "Session 10"). ``None``: ``floor_margin_rel`` in every plan.
     residual_rounds : closed loop only (ours and the peer's): rounds after the main rounds (after
         ``max_rounds``, or as soon as a main plan comes back empty), each planned on a rescan
         with ``residual_overcut_weight`` as the planners' overcut weight and fired whole.
@@ -135,7 +139,7 @@ class StudySettings:
     replan_reseat_passes: int = 0
     residual_rounds: int = 0
     residual_overcut_weight: float = 1.0
-    first_floor_margin_rel: float | None = None
+    first_floor_margin_rel: float | None = 0.2  # FIRST_FLOOR_MARGIN_REL
     ftol: float | None = None
     delta_mm: float | None = None
 
@@ -295,6 +299,20 @@ def fit_models(
 
 
 # -- one run -----------------------------------------------------------------------------------------
+def _first_round_rel(st: StudySettings, models) -> float | None:
+    """The relative floor margin of a plan fired before any rescan: ``first_floor_margin_rel``, or
+    the derived (given) ``floor_margin_rel`` when larger; None when ``first_floor_margin_rel`` is."""
+    if st.first_floor_margin_rel is None:
+        return None
+    from ..resection import FLOOR_MARGIN_REL, _load_models, _margin_from_models, relative_rmse
+
+    if st.floor_margin_rel is not None:
+        base = float(st.floor_margin_rel)
+    else:
+        base = _margin_from_models(_load_models(models)[0], relative_rmse, FLOOR_MARGIN_REL, "{}")[0]
+    return max(float(st.first_floor_margin_rel), base)
+
+
 def _plan_ours(surface, target, models, floor, st: StudySettings, max_shots: int, *, overcut_weight=None, reseat_passes=None, floor_margin_rel=None):
     from .. import plan_resection
 
@@ -425,7 +443,7 @@ def run_method(
             shots, pred, dt, info = _plan_ours(
                 measured, case.target, models, case.floor, st, left, overcut_weight=w,
                 reseat_passes=st.replan_reseat_passes if rounds > 1 else None,
-                floor_margin_rel=st.first_floor_margin_rel if (closed and rounds == 1) else None,
+                floor_margin_rel=_first_round_rel(st, models) if rounds == 1 else None,
             )
         plan_times.append(dt)
         plan_info.append({**info, "shots": len(shots), **({"residual": True} if residual else {})})
@@ -543,8 +561,11 @@ def time_cli(case: Case, model_files, st: StudySettings, out_dir: Path) -> float
     cmd += ["--max-shots", str(st.max_shots), "--max-tilt-deg", str(st.max_tilt_deg)]
     if st.floor_margin_mm is not None:
         cmd += ["--floor-margin", str(st.floor_margin_mm)]
-    if st.floor_margin_rel is not None:
-        cmd += ["--floor-margin-rel", str(st.floor_margin_rel)]
+    rel = _first_round_rel(st, model_files)  # the first plan's (the call times that plan)
+    if rel is None:
+        rel = st.floor_margin_rel
+    if rel is not None:
+        cmd += ["--floor-margin-rel", repr(float(rel))]
     if st.floor_margin_lateral_mm is not None:
         cmd += ["--floor-margin-lateral", str(st.floor_margin_lateral_mm)]
     cmd += ["--out", str(plan), "--overwrite"]
@@ -620,6 +641,10 @@ def _mean(rows, key):
     return float(np.mean(v)) if v else float("nan")
 
 
+def _first_rel_text(v) -> str:
+    return "" if v is None else f", at least {v:g} in every plan fired before a rescan"
+
+
 def table_markdown(record: dict) -> str:
     rows = record["runs"]
     st = record["settings"]
@@ -628,7 +653,7 @@ def table_markdown(record: dict) -> str:
         "",
         f"Command: `{record['command']}`; commit {record['commit']}; {record['date']}; host {record['host']['cores']} cores, "
         f"load average {record['host']['load_before']} before / {record['host']['load_after']} after.",
-        f"Shot limit {st['max_shots']}, floor margin {st['floor_margin_mm']} mm (ours also {_rel_text(st.get('floor_margin_rel'))} x the cut at a floor node), closed loop {st['shots_per_round']} shots per round "
+        f"Shot limit {st['max_shots']}, floor margin {st['floor_margin_mm']} mm (ours also {_rel_text(st.get('floor_margin_rel'))} x the cut at a floor node{_first_rel_text(st.get('first_floor_margin_rel'))}), closed loop {st['shots_per_round']} shots per round "
         f"and at most {st['max_rounds']} rounds, tilt <= {st['max_tilt_deg']} deg; peer N = {st['peer_samples']}, H = {st['peer_horizon']}.",
         "Scores: `resection_metrics` on the simulated post surface (physics, not the model).",
         "",
@@ -957,7 +982,7 @@ def build_arg_parser(p=None):
         "--first-floor-margin-rel",
         type=number(float, min=0.0, max=10.0, what="a relative margin"),
         default=None,
-        help="our closed loop: relative floor margin of the first round's plan, fired before any rescan (default: the derived one)",
+        help="ours: relative floor margin, at least, of every plan fired before a rescan (the feed-forward plan, the closed loop's first round; default 0.2)",
     )
     p.add_argument(
         "--no-cli-timing", action="store_true", help="skip timing `cavityplan resect` per case"
