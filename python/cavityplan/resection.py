@@ -257,6 +257,13 @@ def _load_models(models) -> tuple[list, list[dict]]:
     return out, entries
 
 
+def derived_floor_margin_rel(models) -> tuple[float, str]:
+    """The relative floor margin :func:`plan_resection` uses when none is given, for these models
+    (DepthModel objects or model file paths), and the sentence the plan reports about it."""
+    dms = _load_models(models)[0]
+    return _margin_from_models(dms, relative_rmse, FLOOR_MARGIN_REL, "relative to their depth at the axis ({:.4f})")
+
+
 def _margin_from_models(models, measure, fallback: float, what: str) -> tuple[float, str]:
     """MARGIN_RMSE_FACTOR x the largest of ``measure(model)`` over the models that carry it, or
     ``fallback``; with the sentence the plan reports (``what`` formats the largest value)."""
@@ -468,7 +475,7 @@ def plan_resection(
             raise ValueError(f"floor_margin_mm: must be finite and >= 0, got {floor_margin_mm!r}")
         source = "set by the caller"
     if floor_margin_rel is None:
-        rel, rel_source = _margin_from_models(dms, relative_rmse, FLOOR_MARGIN_REL, "relative to their depth at the axis ({:.4f})")
+        rel, rel_source = derived_floor_margin_rel(dms)
     else:
         rel = floor_margin_rel
         if isinstance(rel, bool) or not isinstance(rel, (int, float, np.integer, np.floating)) or not (np.isfinite(rel) and 0 <= rel <= 10):

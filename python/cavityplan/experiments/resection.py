@@ -68,6 +68,8 @@ CORRECTED = ("cl", "peer-clc")
 #: The peer's protocols as published (the margin target is measured against these).
 PEER_AS_PUBLISHED = ("peer-ff", "peer-cl")
 _OUTPUTS = ("table.md", "figures", "runs", MARKER)
+#: Least relative floor margin of a plan fired before any rescan (``StudySettings.first_floor_margin_rel``).
+FIRST_FLOOR_MARGIN_REL = 0.2
 
 
 @dataclass(frozen=True)
@@ -139,7 +141,7 @@ class StudySettings:
     replan_reseat_passes: int = 0
     residual_rounds: int = 0
     residual_overcut_weight: float = 1.0
-    first_floor_margin_rel: float | None = 0.2  # FIRST_FLOOR_MARGIN_REL
+    first_floor_margin_rel: float | None = FIRST_FLOOR_MARGIN_REL
     ftol: float | None = None
     delta_mm: float | None = None
 
@@ -304,12 +306,9 @@ def _first_round_rel(st: StudySettings, models) -> float | None:
     the derived (given) ``floor_margin_rel`` when larger; None when ``first_floor_margin_rel`` is."""
     if st.first_floor_margin_rel is None:
         return None
-    from ..resection import FLOOR_MARGIN_REL, _load_models, _margin_from_models, relative_rmse
+    from ..resection import derived_floor_margin_rel
 
-    if st.floor_margin_rel is not None:
-        base = float(st.floor_margin_rel)
-    else:
-        base = _margin_from_models(_load_models(models)[0], relative_rmse, FLOOR_MARGIN_REL, "{}")[0]
+    base = float(st.floor_margin_rel) if st.floor_margin_rel is not None else derived_floor_margin_rel(models)[0]
     return max(float(st.first_floor_margin_rel), base)
 
 
@@ -982,7 +981,7 @@ def build_arg_parser(p=None):
         "--first-floor-margin-rel",
         type=number(float, min=0.0, max=10.0, what="a relative margin"),
         default=None,
-        help="ours: relative floor margin, at least, of every plan fired before a rescan (the feed-forward plan, the closed loop's first round; default 0.2)",
+        help=f"ours: relative floor margin, at least, of every plan fired before a rescan (the feed-forward plan, the closed loop's first round; default {FIRST_FLOOR_MARGIN_REL:g}; 0: the derived one)",
     )
     p.add_argument(
         "--no-cli-timing", action="store_true", help="skip timing `cavityplan resect` per case"
